@@ -1,0 +1,214 @@
+"""Anti-aliasing of one layer (Song et al., section 2.1 and 3): resample, cast, displace, scale.
+
+Input is the layer's extruding paths as the slicer wrote them; output is a PathSet: every
+candidate path of the layer resampled, displaced onto the top surface where it is within reach,
+with extrusion and feed per segment. Paths whose vertices did not move keep a `touched` flag of
+False and the writer copies their source lines verbatim.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .gcode import MOVE, Program
+from .spatial import PointGrid
+
+
+@dataclass(frozen=True)
+class Params:
+    w: float = 0.8                 # mm, nozzle / path width
+    tau: float = 1.25              # mm, outer nozzle diameter
+    alpha_deg: float = 45.0        # nozzle side inclination
+    s: float = 0.5                 # slicing plane, fraction of h
+    t_min_h: float = 0.5           # thickness bounds, fractions of h
+    t_max_h: float = 1.5
+    t_min_w: float = 0.05          # thickness bounds, fractions of w
+    t_max_w: float = 1.1
+    resample: float = 1.0          # max segment length, fraction of w
+    merge_tol: float = 0.005       # mm
+    f_min: float = 13.0 * 60       # mm/min
+    overlap: bool = True
+    exclude_roles: tuple = ("skirt", "brim", "support", "bridge", "custom", "wipe")
+    clearance: float = 0.2         # mm, travel lift clearance over raised beads
+    top_nz: float = 0.05           # a hit counts as top-facing above this normal z
+
+    @classmethod
+    def from_config(cls, cfg: dict) -> "Params":
+        n, a = cfg["nozzle"], cfg["antialias"]
+        return cls(w=n["width"], tau=n["outer_diameter"], alpha_deg=n["side_angle"],
+                   s=a["slicing_plane"], t_min_h=a["min_thickness"], t_max_h=a["max_thickness"],
+                   t_min_w=a["min_thickness_w"], t_max_w=a["max_thickness_w"],
+                   resample=a["resample"], merge_tol=a["merge_tolerance"],
+                   f_min=a["min_feedrate"] * 60.0, overlap=a["overlap_reduction"],
+                   exclude_roles=tuple(r.lower() for r in a["roles"]["exclude"]),
+                   clearance=a["travel_clearance"])
+
+    def delta_bounds(self, h: float) -> tuple[float, float]:
+        """Allowed vertical displacement: within the slab [s-h, s] and the thickness bounds."""
+        t_lo = max(self.t_min_h * h, self.t_min_w * self.w)
+        t_hi = min(self.t_max_h * h, self.t_max_w * self.w)
+        return max(self.s * h - h, t_lo - h), min(self.s * h, t_hi - h)
+
+
+@dataclass
+class PathSet:
+    """The candidate paths of one layer, flattened. Vertex v of path p is at off[p] + k."""
+
+    z: float
+    h: float
+    line_start: np.ndarray   # (P,) source line of each path's first move
+    line_stop: np.ndarray    # (P,) one past its last move
+    off: np.ndarray          # (P+1,) vertex offsets
+    xyz: np.ndarray          # (V,3) output vertices (the first of a path is its start point)
+    delta: np.ndarray        # (V,) vertical displacement applied
+    e: np.ndarray            # (V,) extrusion of the segment that ends at v (0 at a path start)
+    f: np.ndarray            # (V,) feed of the segment that ends at v, mm/min
+    touched: np.ndarray      # (P,) bool: output differs from the source
+    role: list = field(default_factory=list)
+    stats: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.line_start)
+
+    def path(self, p: int) -> slice:
+        return slice(int(self.off[p]), int(self.off[p + 1]))
+
+    def raised_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """XY and top Z of the vertices of touched paths that sit above the layer's Z."""
+        mask = np.repeat(self.touched, np.diff(self.off)) & (self.delta > 1e-6)
+        return self.xyz[mask, :2], self.xyz[mask, 2]
+
+
+def empty(z: float, h: float) -> PathSet:
+    zi = np.zeros(0, np.int64)
+    return PathSet(z, h, zi, zi, np.zeros(1, np.int64), np.zeros((0, 3)), np.zeros(0),
+                   np.zeros(0), np.zeros(0), np.zeros(0, bool), [], {"vertices": 0, "displaced": 0,
+                                                                      "max_delta": 0.0, "paths": 0,
+                                                                      "touched": 0})
+
+
+def candidate_moves(program: Program, a: int, b: int, exclude_roles: tuple) -> np.ndarray:
+    """Lines in [a, b) that anti-aliasing may rewrite: plain G0/G1 extrusions in a safe state
+    whose role is not excluded (arcs, relative-XYZ and inch blocks pass through)."""
+    sl = slice(a, b)
+    ok = program.extruding[sl] & (program.kind[sl] == MOVE) & ~program.unsafe[sl]
+    if exclude_roles and len(program.roles) > 1:
+        bad_role = np.array([any(x in r for x in exclude_roles) for r in program.roles], bool)
+        ok &= ~bad_role[program.role[sl]]
+    return ok
+
+
+def displace(program: Program, a: int, b: int, z: float, h: float, caster, params: Params,
+             below: PointGrid | None = None) -> PathSet:
+    """Anti-alias the extruding paths of lines [a, b) of a layer at height z, thickness h.
+
+    `below` holds the previous layer's raised vertices (XY, delta): where a bead below was raised,
+    this layer's bead there is thinner and gets less material (paper, section 3.3).
+    """
+    ok = candidate_moves(program, a, b, params.exclude_roles)
+    if not ok.any() or not np.isfinite(h):
+        return empty(z, h)
+    idx = np.nonzero(ok)[0] + a
+    # Paths: runs of consecutive candidate lines.
+    brk = np.concatenate([[True], np.diff(idx) > 1])
+    p_of = np.cumsum(brk) - 1
+    n_paths = int(p_of[-1]) + 1
+    line_start = idx[brk]
+    line_stop = idx[np.concatenate([brk[1:], [True]])] + 1
+
+    start = program.start_xyz[idx]
+    end = program.xyz[idx]
+    seg_len = np.linalg.norm(end[:, :2] - start[:, :2], axis=1)
+    pieces = np.maximum(1, np.ceil(seg_len / (params.resample * params.w) - 1e-9).astype(np.int64))
+
+    # Vertex layout per path: its start point, then every piece's end point.
+    piece_seg = np.repeat(np.arange(len(idx)), pieces)
+    k_in_seg = np.arange(len(piece_seg)) - np.repeat(np.cumsum(pieces) - pieces, pieces)
+    t = (k_in_seg + 1) / pieces[piece_seg]
+    pts = start[piece_seg] + (end[piece_seg] - start[piece_seg]) * t[:, None]
+    piece_path = p_of[piece_seg]
+    pieces_per_path = np.bincount(piece_path, minlength=n_paths)
+    off = np.concatenate([[0], np.cumsum(pieces_per_path + 1)])
+    nv = int(off[-1])
+    xyz = np.empty((nv, 3))
+    first_v = off[:-1]
+    is_first = np.zeros(nv, bool)
+    is_first[first_v] = True
+    xyz[first_v] = start[brk]
+    xyz[~is_first] = pts
+    seg_of_v = np.full(nv, -1, np.int64)
+    seg_of_v[~is_first] = piece_seg
+    # An original vertex ends its segment (or starts a path): it is never merged away.
+    original = is_first.copy()
+    original[~is_first] = k_in_seg == pieces[piece_seg] - 1
+    xyz[:, 2] = z
+
+    # Cast, keep top-facing hits in the window, clamp to the thickness bounds.
+    lo, hi = params.delta_bounds(h)
+    dz, nz, hit = caster.nearest(xyz[:, :2], xyz[:, 2], params.s * h - h, params.s * h)
+    top = hit & (nz > params.top_nz)
+    delta = np.where(top, np.nan_to_num(dz), 0.0)
+    delta = np.clip(delta, lo, hi)
+    delta[np.abs(delta) < 1e-6] = 0.0
+
+    # Thickness below: a raised bead of the previous layer makes this one thinner.
+    raised_below = np.zeros(nv)
+    if params.overlap and below is not None and len(below):
+        raised_below = np.maximum(0.0, below.max_within(xyz[:, :2], params.w / 2, default=0.0))
+    thick = h + delta - raised_below
+    t_lo = max(params.t_min_h * h, params.t_min_w * params.w)
+    thick = np.maximum(thick, t_lo)
+
+    # Per piece (vertex v > path start): extrusion and feed from its two ends.
+    e_out = np.zeros(nv)
+    f_out = np.zeros(nv)
+    pv = np.nonzero(~is_first)[0]
+    seg = seg_of_v[pv]
+    frac = 1.0 / pieces[seg]
+    scale = (thick[pv] + thick[pv - 1]) / (2.0 * h)
+    e_out[pv] = program.de[idx[seg]] * frac * scale
+    f_ini = program.f[idx[seg]]
+    ddelta = np.abs(delta[pv] - delta[pv - 1]) / h
+    f_mod = f_ini + np.minimum(ddelta, 1.0) * (params.f_min - f_ini)
+    f_out[pv] = np.where(params.f_min < f_ini, f_mod, f_ini)
+    xyz[:, 2] = z + delta
+
+    # Which paths changed at all.
+    changed_v = (np.abs(delta) > 1e-6) | (raised_below > 1e-6)
+    touched = np.zeros(n_paths, bool)
+    path_of_v = np.repeat(np.arange(n_paths), np.diff(off))
+    np.logical_or.at(touched, path_of_v, changed_v)
+
+    # Merge pieces back where nothing varies: flat runs at one height and thickness, same feed.
+    q = params.merge_tol
+    qd = np.round(delta / q)
+    qt = np.round(thick / q)
+    keep = np.ones(nv, bool)
+    inner = np.nonzero(~original)[0]      # never a path start nor a segment end
+    same_left = (qd[inner] == qd[inner - 1]) & (qt[inner] == qt[inner - 1])
+    same_right = (qd[inner] == qd[inner + 1]) & (qt[inner] == qt[inner + 1])
+    same_f = np.abs(f_out[inner] - f_out[inner + 1]) < 0.05
+    keep[inner[same_left & same_right & same_f]] = False
+    # A kept vertex's segment absorbs the extrusion of the pieces merged into it.
+    e_cum = np.cumsum(e_out)
+    kept = np.nonzero(keep)[0]
+    new_e = np.diff(np.concatenate([[0.0], e_cum[kept]]))
+    new_off = np.searchsorted(kept, off)
+    new_e[new_off[:-1]] = 0.0
+    # Drop the merged vertices.
+    xyz, delta, f_out = xyz[kept], delta[kept], f_out[kept]
+    e_final = new_e
+
+    roles = [program.roles[r] for r in program.role[line_start]]
+    n_touched = int(touched.sum())
+    stats = {
+        "paths": n_paths,
+        "touched": n_touched,
+        "vertices": nv,
+        "vertices_out": int(len(kept)),
+        "displaced": int((np.abs(delta) > 1e-6).sum()),
+        "max_delta": float(np.abs(delta).max()) if len(delta) else 0.0,
+    }
+    return PathSet(z, h, line_start, line_stop, new_off, xyz, delta, e_final, f_out, touched,
+                   roles, stats)

@@ -1,0 +1,251 @@
+"""The whole method on one program: layers, placement, anti-aliasing, ordering, writing.
+
+`Engine` holds what is fixed for a job (mesh, caster, parameters) and processes one layer at a
+time with explicit state in and out, so the offline command and the live daemon run the same
+code: the daemon calls `Engine.layer` as layers arrive, `process_program` calls it in a loop.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from . import antialias, emit, layers as layers_mod
+from .antialias import Params, PathSet
+from .config import defaults
+from .errors import SublayerError
+from .gcode import Program, join, parse
+from .spatial import PointGrid
+
+try:  # ordering lands in its own module; without it paths print in place
+    from .order import order_layer
+except ImportError:  # pragma: no cover - only while order.py does not exist
+    order_layer = None
+
+
+OBJECT_EXCLUDE = ("skirt", "brim", "custom", "wipe", "purge", "prime")
+
+
+def params_for(program: Program | None, config: dict, overrides: dict | None = None) -> Params:
+    """Parameters from the config, the G-code's own header (nozzle), then explicit overrides."""
+    p = Params.from_config(config)
+    hints = program.hints if program is not None else {}
+    changes = {}
+    if "nozzle_diameter" in hints and hints["nozzle_diameter"] > 0:
+        changes["w"] = float(hints["nozzle_diameter"])
+    changes.update(overrides or {})
+    if changes:
+        from dataclasses import replace
+        p = replace(p, **changes)
+    return p
+
+
+def object_mask(program: Program, lay: layers_mod.Layers) -> np.ndarray:
+    """Extruding lines that belong to the object, not skirt, brim or purge lines.
+
+    With role labels (PrusaSlicer, Cura) the labels decide. Without them (comments stripped),
+    the first layer is left out: that is where skirts, brims and purge lines live.
+    """
+    ext = program.extruding.copy()
+    if len(program.roles) > 1:
+        bad = np.array([any(x in r for x in OBJECT_EXCLUDE) for r in program.roles], bool)
+        ext &= ~bad[program.role]
+        ext &= program.role != 0
+    else:
+        if len(lay) > 1:
+            ext[: lay.stop[0]] = False
+    return ext
+
+
+@dataclass
+class LayerResult:
+    lines: list[str]
+    stats: dict
+    pathset: PathSet | None = None
+
+
+@dataclass
+class Engine:
+    """A job's fixed parts: the caster over the placed mesh and the parameters."""
+
+    caster: object
+    params: Params
+    order: dict = field(default_factory=lambda: defaults()["order"])
+
+    def layer(self, program: Program, a: int, b: int, z: float, h: float, state: emit.PrinterState,
+              below: PointGrid | None, reorder: bool = True) -> tuple[LayerResult, emit.PrinterState, PointGrid | None]:
+        t0 = time.perf_counter()
+        ps = antialias.displace(program, a, b, z, h, self.caster, self.params, below)
+        t1 = time.perf_counter()
+        stats = dict(ps.stats)
+        if reorder and order_layer is not None and self.order.get("enabled", True) and ps.touched.any():
+            plan, ostats = order_layer(program, a, b, ps, self.params, self.order)
+            stats.update(ostats)
+        else:
+            plan = emit.in_place_plan(ps, a, b)
+        t2 = time.perf_counter()
+        lines, state = emit.write_layer(program, a, b, ps, plan, self.params, state)
+        t3 = time.perf_counter()
+        stats.update(t_antialias=t1 - t0, t_order=t2 - t1, t_write=t3 - t2,
+                     lines_in=b - a, lines_out=len(lines))
+        xy, top = ps.raised_points()
+        below_next = PointGrid(xy, top - z, self.params.w / 2) if len(xy) else None
+        return LayerResult(lines, stats, ps), state, below_next
+
+
+def make_engine(mesh_vertices: np.ndarray, mesh_faces: np.ndarray, params: Params, config: dict,
+                backend: str = "auto") -> Engine:
+    from .raycast import Caster
+    return Engine(Caster(mesh_vertices, mesh_faces, backend=backend), params, dict(config["order"]))
+
+
+def place_for(program: Program, lay: layers_mod.Layers, mesh, transform: str, params: Params,
+              gcode_name: str):
+    """Place the mesh in the G-code's frame and check that the two belong together."""
+    from . import mesh as mesh_mod
+    mode, offset = mesh_mod.parse_transform(transform)
+    objm = object_mask(program, lay)
+    if not objm.any():
+        raise SublayerError(f"{gcode_name}: no object extrusion found to place the mesh on")
+    object_xy = np.vstack([program.xyz[objm, :2], program.start_xyz[objm, :2]])
+    placed = mesh_mod.place(mesh, mode, object_xy=object_xy, offset=offset)
+    # Per-layer extrusion extents of the object, for the fit check.
+    lid = np.searchsorted(lay.stop, np.nonzero(objm)[0], side="right")
+    pts = program.xyz[objm, :2]
+    L = len(lay)
+    mn = np.full((L, 2), np.inf)
+    mx = np.full((L, 2), -np.inf)
+    np.minimum.at(mn, lid, pts)
+    np.maximum.at(mx, lid, pts)
+    has = np.isfinite(mn[:, 0])
+    mesh_mod.check_fit(placed, lay.z[has], mn[has], mx[has], tol=1.0 + params.w,
+                       name=mesh.name, gcode_name=gcode_name)
+    return placed
+
+
+def process_program(program: Program, engine: Engine | None, reorder: bool = True,
+                    progress: Callable[[float], None] | None = None) -> tuple[list[str], dict]:
+    """Anti-alias a whole program. engine None = pass everything through (for comparisons)."""
+    t0 = time.perf_counter()
+    lay = layers_mod.split(program)
+    stats: dict = {"layers": len(lay), "warnings": list(program.warnings)}
+    out: list[str] = []
+    if lay.spiral or engine is None:
+        if lay.spiral:
+            stats["warnings"].append(f"{program.name}: spiral vase (continuous Z): passed through unmodified")
+        out = list(program.lines)
+        stats.update(_summary(program, out, [], time.perf_counter() - t0))
+        return out, stats
+    state = emit.PrinterState()
+    below = None
+    per_layer = []
+    for k in range(len(lay)):
+        a, b = int(lay.start[k]), int(lay.stop[k])
+        if k == 0 or not np.isfinite(lay.h[k]) or program.unsafe[a:b].any():
+            out.extend(program.lines[a:b])
+            below = None
+        else:
+            res, state, below = engine.layer(program, a, b, float(lay.z[k]), float(lay.h[k]), state,
+                                             below, reorder)
+            out.extend(res.lines)
+            per_layer.append(res.stats)
+        if progress is not None:
+            progress((k + 1) / len(lay))
+    stats.update(_summary(program, out, per_layer, time.perf_counter() - t0))
+    return out, stats
+
+
+def _summary(program: Program, out: list[str], per_layer: list[dict], seconds: float) -> dict:
+    s = {
+        "lines_in": len(program.lines),
+        "lines_out": len(out),
+        "e_in": float(program.de[program.de > 0].sum()),
+        "vertices": int(sum(p.get("vertices", 0) for p in per_layer)),
+        "vertices_displaced": int(sum(p.get("displaced", 0) for p in per_layer)),
+        "max_delta": float(max((p.get("max_delta", 0.0) for p in per_layer), default=0.0)),
+        "layers_touched": int(sum(1 for p in per_layer if p.get("touched", 0))),
+        "seconds": seconds,
+        "t_antialias": float(sum(p.get("t_antialias", 0) for p in per_layer)),
+        "t_order": float(sum(p.get("t_order", 0) for p in per_layer)),
+        "t_write": float(sum(p.get("t_write", 0) for p in per_layer)),
+    }
+    order_times = [p["t_order"] for p in per_layer if "t_order" in p]
+    if order_times:
+        s["t_order_p50"] = float(np.percentile(order_times, 50))
+        s["t_order_p99"] = float(np.percentile(order_times, 99))
+        s["t_order_max"] = float(np.max(order_times))
+    for key in ("subpaths", "cycles_broken", "seams_before", "seams_after"):
+        if any(key in p for p in per_layer):
+            s[key] = int(sum(p.get(key, 0) for p in per_layer))
+    return s
+
+
+def read_text(path: str) -> str:
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read()
+    except OSError as exc:
+        raise SublayerError(f"{path}: {exc.strerror or exc}") from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError:
+        if b"\x00" in data[:65536]:
+            raise SublayerError(f"{path}: binary data: not a G-code file") from None
+        return data.decode("latin-1")
+
+
+def write_atomic(path: str, text: str) -> None:
+    """Write next to the target and rename: a failed run never leaves a partial output file."""
+    d = os.path.dirname(os.path.abspath(path)) or "."
+    fd, tmp = tempfile.mkstemp(prefix=".sublayer-", dir=d)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def process_file(gcode_path: str, mesh_path: str, out_path: str, config: dict | None = None,
+                 transform: str = "auto", progress: Callable[[float], None] | None = None,
+                 reorder: bool = True, backend: str = "auto", overrides: dict | None = None) -> dict:
+    """Anti-alias a G-code file against its mesh and write the result atomically.
+
+    Raises SublayerError with a one-line message for bad input, including a mesh that does not
+    belong to the G-code. Returns the statistics.
+    """
+    from . import mesh as mesh_mod
+    cfg = config if config is not None else defaults()
+    t0 = time.perf_counter()
+    program = parse(read_text(gcode_path), name=gcode_path, strict=True)
+    t_parse = time.perf_counter() - t0
+    mesh, mesh_warnings = mesh_mod.load_mesh(mesh_path)
+    lay = layers_mod.split(program)
+    params = params_for(program, cfg, overrides)
+    t1 = time.perf_counter()
+    placed = place_for(program, lay, mesh, transform, params, gcode_path)
+    engine = make_engine(placed.vertices, placed.faces, params, cfg, backend)
+    t_mesh = time.perf_counter() - t1
+    out, stats = process_program(program, engine, reorder=reorder, progress=progress)
+    t2 = time.perf_counter()
+    text = join(out, program.crlf)
+    write_atomic(out_path, text)
+    stats["t_write_file"] = time.perf_counter() - t2
+    stats["t_parse"] = t_parse
+    stats["t_mesh"] = t_mesh
+    stats["seconds"] = time.perf_counter() - t0
+    stats["warnings"] = mesh_warnings + stats["warnings"]
+    stats["backend"] = engine.caster.backend
+    stats["nozzle_width"] = params.w
+    stats["transform"] = {"mode": placed.mode, "offset": [float(v) for v in placed.offset]}
+    out_prog = parse(out, name=os.path.basename(out_path))
+    stats["e_out"] = float(out_prog.de[out_prog.de > 0].sum())
+    return stats
