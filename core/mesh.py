@@ -27,6 +27,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import SublayerError
+
 __all__ = [
     "MeshError",
     "Mesh",
@@ -71,7 +73,7 @@ _UNIT_HINTS = (
 _PAIR_CHUNK = 2_000_000
 
 
-class MeshError(ValueError):
+class MeshError(SublayerError):
     """A mesh that cannot be used; the message is one line naming the file."""
 
 
