@@ -23,6 +23,7 @@ from __future__ import annotations
 import io
 import math
 import os
+import zipfile
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -56,6 +57,11 @@ _3MF_UNIT_MM = {
     "foot": 304.8,
     "meter": 1000.0,
 }
+
+# Uploads come from the network: refuse a 3MF whose parts unpack to more than this (zip bomb).
+_3MF_MAX_UNPACKED = 512 * 1024 * 1024
+# Where slicers keep object names that the 3MF core model leaves out (PrusaSlicer; Orca/Bambu).
+_3MF_NAME_CONFIGS = ("metadata/slic3r_pe_model.config", "metadata/model_settings.config")
 
 # A correct mesh can still differ from the extrusion on a few layers (tips the slicer drops,
 # tiny features below the minimum width); more than this fraction of layers off is a mismatch.
@@ -111,7 +117,7 @@ def _suffix(path: str) -> str:
 
 
 def _read_scene(display: str, fmt: str, path: str, data: bytes | None):
-    """trimesh scene from a file or bytes; every failure becomes a MeshError naming the file."""
+    """(trimesh scene, raw bytes) from a file or bytes; every failure is a MeshError naming the file."""
     import trimesh  # deferred: importing trimesh costs ~0.3 s, the CLI's --help should not pay it
 
     if data is None:
@@ -124,10 +130,48 @@ def _read_scene(display: str, fmt: str, path: str, data: bytes | None):
             raise MeshError(f"{display}: cannot read: {exc.strerror or exc}") from None
     if len(data) == 0:
         raise MeshError(f"{display}: file is empty")
+    if fmt == "3mf":
+        _check_zip_size(display, data)
     try:
-        return trimesh.load_scene(io.BytesIO(data), file_type=fmt, process=False)
+        return trimesh.load_scene(io.BytesIO(data), file_type=fmt, process=False), data
     except Exception as exc:  # trimesh's loaders raise anything from KeyError to BadZipFile
         raise MeshError(f"{display}: not a readable {fmt.upper()} file ({_one_line(exc)})") from None
+
+
+def _check_zip_size(display: str, data: bytes) -> None:
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as z:
+            unpacked = sum(info.file_size for info in z.infolist())
+    except (zipfile.BadZipFile, OSError, ValueError) as exc:
+        raise MeshError(f"{display}: not a readable 3MF file ({_one_line(exc)})") from None
+    if unpacked > _3MF_MAX_UNPACKED:
+        raise MeshError(
+            f"{display}: 3MF unpacks to {unpacked / 2**20:.0f} MiB, more than the "
+            f"{_3MF_MAX_UNPACKED / 2**20:.0f} MiB allowed"
+        )
+
+
+def _slicer_object_names(data: bytes) -> dict[str, str]:
+    """{3MF object id: name} from a slicer's config part; {} when there is none or it is unreadable."""
+    try:
+        from lxml import etree
+
+        with zipfile.ZipFile(io.BytesIO(data)) as z:
+            parts = {info.filename.lower(): info.filename for info in z.infolist()}
+            names: dict[str, str] = {}
+            for wanted in _3MF_NAME_CONFIGS:
+                if wanted not in parts:
+                    continue
+                parser = etree.XMLParser(resolve_entities=False, no_network=True, load_dtd=False)
+                root = etree.fromstring(z.read(parts[wanted]), parser=parser)
+                for obj in root.iter("object"):
+                    for meta in obj.iter("metadata"):
+                        if meta.get("key") == "name" and meta.get("value") and obj.get("id"):
+                            names.setdefault(obj.get("id"), meta.get("value"))
+                            break
+            return names
+    except Exception:  # names are a courtesy for reports; a broken config part must not stop a load
+        return {}
 
 
 def _flatten(scene, display: str) -> tuple[np.ndarray, np.ndarray, list]:
@@ -197,7 +241,7 @@ def load_mesh(path: str | os.PathLike, data: bytes | None = None) -> tuple[Mesh,
             f"{name}: unknown mesh format {('.' + fmt) if fmt else '(no suffix)'}; "
             f"expected one of {', '.join('.' + f for f in FORMATS)}"
         )
-    scene = _read_scene(name if data is not None else spath, fmt, spath, data)
+    scene, raw = _read_scene(name if data is not None else spath, fmt, spath, data)
     vertices, faces, nodes = _flatten(scene, name)
     warnings: list[str] = []
 
@@ -211,7 +255,11 @@ def load_mesh(path: str | os.PathLike, data: bytes | None = None) -> tuple[Mesh,
         elif scale != 1.0:
             warnings.append(f"{name}: 3MF unit is {unit}; converted to mm (x{scale:g})")
         vertices = vertices * scale
+        # trimesh names a build item by the object's name attribute, else by its id; slicers
+        # keep the name the user sees in their own config part
+        slicer_names = _slicer_object_names(raw)
         for node_name, tf in nodes:
+            node_name = slicer_names.get(node_name, node_name)
             tf = tf.copy()
             tf[:3, 3] *= scale
             objects.append((node_name, tf))

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import io
 import os
+import re
 import shutil
 import subprocess
 import zipfile
@@ -157,6 +158,32 @@ def test_3mf_in_inches_is_converted_to_mm_with_a_warning(tmp_path):
     np.testing.assert_allclose(mesh.vertices.max(axis=0), np.array([155, 60, 10]) * 25.4, atol=1e-6)
     offsets = {n: t[:3, 3] for n, t in mesh.objects}
     np.testing.assert_allclose(offsets["ball"], np.array([150, 50, 0]) * 25.4)
+
+
+def test_3mf_that_unpacks_too_large_is_refused(monkeypatch):
+    data = _two_object_3mf()
+    monkeypatch.setattr(core_mesh, "_3MF_MAX_UNPACKED", 4096)
+    with pytest.raises(MeshError, match=r"^plate\.3mf: 3MF unpacks to \d+ MiB, more than the 0 MiB allowed"):
+        load_mesh("plate.3mf", data=data)
+
+
+def test_3mf_object_names_come_from_the_slicer_config():
+    with zipfile.ZipFile(io.BytesIO(_two_object_3mf())) as zin:
+        parts = {name: zin.read(name) for name in zin.namelist()}
+    model = parts["3D/3dmodel.model"].decode()
+    ids = dict(re.findall(r'<object id="(\d+)" name="(\w+)"', model))
+    assert len(ids) == 2
+    # a PrusaSlicer project: objects unnamed in the model, their names in the slicer's config part
+    parts["3D/3dmodel.model"] = re.sub(r' (name|partnumber)="\w+"', "", model).encode()
+    parts["Metadata/Slic3r_PE_model.config"] = (
+        "<config>" + "".join(f'<object id="{i}"><metadata type="object" key="name" value="{n}.stl"/></object>'
+                             for i, n in ids.items()) + "</config>").encode()
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w") as zout:
+        for name, body in parts.items():
+            zout.writestr(name, body)
+    mesh, _ = load_mesh("project.3mf", data=out.getvalue())
+    assert sorted(n for n, _ in mesh.objects) == sorted(f"{n}.stl" for n in ids.values())
 
 
 def test_open_box_loads_with_a_watertight_warning(tmp_path):
@@ -501,6 +528,24 @@ def test_check_fit_against_prusaslicer_output(tmp_path):
                   name="cone.stl", gcode_name="cone.gcode")
     with pytest.raises(MeshError, match=r"wrong offset"):
         check_fit(place(mesh, "explicit", offset=np.array([2.0, 0, 0])), z, lo, hi, tol=0.6)
+
+
+@pytest.mark.skipif(shutil.which("prusa-slicer") is None, reason="prusa-slicer not installed")
+def test_prusaslicer_3mf_project_is_placed_by_its_build_transforms(tmp_path):
+    cone = trimesh.creation.cone(radius=8, height=10, sections=48)
+    stl = tmp_path / "cone.stl"
+    stl.write_bytes(cone.export(file_type="stl"))
+    project, gcode = tmp_path / "project.3mf", tmp_path / "project.gcode"
+    for args in (["--export-3mf", "--center", "90,70", "--output", str(project), str(stl)],
+                 ["--export-gcode", "--dont-arrange", "--output", str(gcode), str(project)]):
+        subprocess.run(["prusa-slicer", *args], check=True, capture_output=True, timeout=120)
+    z, lo, hi, _ = _gcode_object_layers(gcode)
+    mesh, warnings = load_mesh(project)
+    assert warnings == []
+    assert [n for n, _ in mesh.objects] == ["cone.stl"]
+    placed = place(mesh, "3mf")
+    np.testing.assert_allclose((placed.bounds()[0, :2] + placed.bounds()[1, :2]) / 2, [90, 70], atol=1e-6)
+    check_fit(placed, z, lo, hi, tol=0.6, name="project.3mf", gcode_name="project.gcode")
 
 
 # ----------------------------------------------------------------------------- shared meshes
