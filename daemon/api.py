@@ -145,7 +145,8 @@ def _write_atomic(directory: Path, name: str, data: bytes) -> Path:
         raise ValueError(f"refusing to write outside {directory}")
     tmp = directory / f".upload-{secrets.token_hex(8)}"
     try:
-        tmp.write_bytes(data)
+        with os.fdopen(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600), "wb") as f:
+            f.write(data)
         os.replace(tmp, target)      # readers never see a half-written mesh
     finally:
         tmp.unlink(missing_ok=True)
