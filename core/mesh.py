@@ -187,8 +187,11 @@ def _flatten(scene, display: str) -> tuple[np.ndarray, np.ndarray, list]:
             continue
         v = np.asarray(geom.vertices, dtype=np.float64)
         v = v @ transform[:3, :3].T + transform[:3, 3]
+        f = np.asarray(geom.faces, dtype=np.int64)
+        if np.linalg.det(transform[:3, :3]) < 0:  # a mirrored instance: keep normals pointing out
+            f = f[:, ::-1]
         verts.append(v)
-        faces.append(np.asarray(geom.faces, dtype=np.int64) + count)
+        faces.append(f + count)
         nodes.append((str(node), np.array(transform, dtype=np.float64)))
         count += len(v)
     if not verts:

@@ -152,6 +152,15 @@ def test_3mf_with_two_objects_keeps_their_build_placement(tmp_path):
     assert placed.mode == "3mf"
 
 
+def test_mirrored_3mf_instance_keeps_outward_normals():
+    scene = trimesh.Scene()
+    scene.add_geometry(_box((10, 10, 10)), node_name="left", transform=np.diag([-1.0, 1, 1, 1]))
+    mesh, _ = load_mesh("mirror.3mf", data=scene.export(file_type="3mf"))
+    solid = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+    assert solid.volume == pytest.approx(1000.0)  # signed: inward normals would give -1000
+    np.testing.assert_allclose(mesh.vertices.min(axis=0), [-10, 0, 0])
+
+
 def test_3mf_in_inches_is_converted_to_mm_with_a_warning(tmp_path):
     mesh, warnings = load_mesh("plate.3mf", data=_two_object_3mf(unit="inch"))
     assert any("inch" in w and "plate.3mf" in w for w in warnings)
