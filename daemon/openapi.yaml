@@ -83,7 +83,7 @@ paths:
         - name: transform
           in: query
           required: false
-          description: Placement of the mesh on the bed (syntax defined by core.mesh; empty = default)
+          description: "Placement of the mesh on the bed: auto (default; centred on the extrusion, bottom on the bed), none, 3mf, or an offset x,y,z in mm"
           schema: {type: string, maxLength: 200}
       requestBody:
         required: true
