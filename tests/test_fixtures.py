@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 FIX = Path(__file__).resolve().parent.parent / "fixtures"
 GCODE = FIX / "gcode"
@@ -157,3 +158,33 @@ def test_gcode_is_in_the_mesh_frame(name):
         assert (body[:, :2] >= lo[:2] - 0.01).all() and (body[:, :2] <= hi[:2] + 0.01).all()
     top = xyz[:, 2].max()
     assert hi[2] - 0.6 <= top <= hi[2] + 0.35, f"{name}: top layer z {top} vs mesh {hi[2]}"
+
+
+@settings(max_examples=60, deadline=None)
+@given(layers=st.lists(st.tuples(st.integers(1, 4), st.integers(0, 3)), min_size=1, max_size=8),
+       relative=st.booleans(), hop=st.sampled_from([0.2, 0.4, 0.6]))
+def test_checker_counts_layers_and_hops_in_synthetic_gcode(layers, relative, hop):
+    """The fixture checker's layer and z-hop counts on G-code written to a known plan:
+    per layer, some extruding segments and some retracted travels with a z-hop."""
+    lines = ["M83" if relative else "M82", "G92 E0"]
+    e, z, want_z, want_hops = 0.0, 0.0, [], 0
+    for k, (segments, hops) in enumerate(layers):
+        z = round(0.3 * (k + 1), 3)
+        lines.append(f"G1 Z{z:g} F600")
+        want_z.append(z)
+        for s in range(segments):
+            e += 0.5
+            lines.append(f"G1 X{10 + s} Y{10 + k} E{0.5 if relative else e:.5f}")
+        for h in range(hops):
+            e -= 0.8
+            lines.append(f"G1 E{-0.8 if relative else e:.5f} F2100")
+            lines += [f"G1 Z{z + hop:g} F600", f"G1 X{30 + h} Y{5 + k} F9000", f"G1 Z{z:g}"]
+            e += 0.8
+            lines.append(f"G1 E{0.8 if relative else e:.5f} F2100")
+            e += 0.5
+            lines.append(f"G1 X{31 + h} Y{6 + k} E{0.5 if relative else e:.5f}")
+            want_hops += 1
+    text = "\n".join(lines) + "\n"
+    assert make.layer_heights(text) == want_z
+    assert make.count_z_hops(text) == want_hops
+    assert make.count_retractions(text) == want_hops
