@@ -26,7 +26,7 @@ from aiohttp import web
 
 from sublayer.core.errors import SublayerError
 
-from . import auth
+from . import api_shapes, auth
 from .api_events import EventHub
 from .api_metrics import render_metrics
 
@@ -56,6 +56,7 @@ TOKEN = web.AppKey("token", str)
 HUB = web.AppKey("hub", EventHub)
 STATIC = web.AppKey("static", dict)
 MESH_LOCK = web.AppKey("mesh_lock", asyncio.Lock)
+LAYER_CACHE = web.AppKey("layer_cache", dict)
 
 
 class ApiStartError(SublayerError):
@@ -306,7 +307,17 @@ async def get_layer(request: web.Request) -> web.Response:
     raw = request.match_info["n"]
     if not re.fullmatch(r"\d{1,9}", raw):
         return error(400, "bad_layer", f"layer index must be a non-negative integer, got {raw[:40]!r}")
-    detail = request.app[DAEMON].layer_detail(int(raw))
+    n = int(raw)
+    record = request.app[DAEMON].layer_detail(n)
+    cache = request.app[LAYER_CACHE]
+    key = (n, id(record))
+    detail = cache.get(key, (None, None))[1]
+    if detail is None and record is not None:
+        # G-code -> paths is ~10 ms per 1,000 lines: off the loop that feeds the printer
+        detail = await asyncio.get_running_loop().run_in_executor(None, api_shapes.layer_detail, record, n)
+        cache[key] = (record, detail)     # holding the record keeps its id() unique
+        while len(cache) > 8:
+            cache.pop(next(iter(cache)))
     if detail is None:
         return error(404, "no_such_layer", f"layer {int(raw)} is not (or no longer) kept by the daemon")
     return json_response(detail)
@@ -318,7 +329,7 @@ async def get_config(request: web.Request) -> web.Response:
 
 async def get_metrics(request: web.Request) -> web.Response:
     hub = request.app[HUB]
-    text = render_metrics(request.app[DAEMON].snapshot(), hub.stats())
+    text = render_metrics(hub.status(), hub.stats())
     return web.Response(text=text, content_type="text/plain", charset="utf-8",
                         headers={"X-Prometheus-Format": "0.0.4"})
 
@@ -381,6 +392,7 @@ def make_app(daemon: Any, config: Optional[Mapping] = None) -> web.Application:
     app[TOKEN] = auth.load_token(settings)
     app[STATIC] = _static_table()
     app[MESH_LOCK] = asyncio.Lock()
+    app[LAYER_CACHE] = {}
     app[HUB] = EventHub(daemon, dumps=dumps)
 
     app.router.add_get("/", get_index)

@@ -18,6 +18,8 @@ from typing import Any, Callable
 
 from aiohttp import WSCloseCode, WSMsgType, web
 
+from . import api_shapes
+
 log = logging.getLogger("sublayer.api")
 
 
@@ -83,7 +85,7 @@ class EventHub:
 
     # -- state
     def status(self) -> dict:
-        snap = dict(self.daemon.snapshot())
+        snap = api_shapes.status(self.daemon.snapshot())
         snap["api"] = self.stats()
         return snap
 
@@ -125,6 +127,8 @@ class EventHub:
                 if event.get("type") == "status":
                     self._dirty.set()
                 elif self.clients:
+                    if event.get("type") == "layer":
+                        event = {**api_shapes.layer_stats(event), "type": "layer"}
                     self.sent_events += 1
                     self.broadcast(self.dumps(event))
         finally:

@@ -303,7 +303,7 @@ function drawLayer() {
   if (!isFinite(x0)) { ctx.fillStyle = "#9aa3ad"; ctx.fillText("layer has no extrusion", 10, 20); return; }
   let maxd = 0;
   for (const row of d.delta || []) for (const v of row) if (isFinite(v)) maxd = Math.max(maxd, Math.abs(v));
-  const range = d.height ? d.height / 2 : (maxd || 0.1);
+  const range = d.height ? d.height / 2 : Math.max(maxd, 0.05);
   const pad = 10, span = Math.max(x1 - x0, y1 - y0, 1e-6);
   const s = Math.min(w - 2 * pad, h - 2 * pad) / span;
   const ox = (w - (x1 - x0) * s) / 2, oy = (h - (y1 - y0) * s) / 2;
