@@ -237,3 +237,76 @@ class OctoPrintServer:
 
 def cleanup(basedir: str) -> None:
     shutil.rmtree(basedir, ignore_errors=True)
+
+
+class DaemonInThread:
+    """The real Sublayer daemon (service + HTTP API) on its own asyncio loop in a thread.
+
+    config: a daemon config dict (printer, host, buffer sections); the API listens on api_port
+    with `token`. The printer behind it is whatever listens at config["printer"]["port"].
+    """
+
+    def __init__(self, config: Dict[str, Any], api_port: int, token: str, state_dir: str) -> None:
+        import copy
+
+        self.config = copy.deepcopy(config)
+        self.config["api"] = {"bind": "127.0.0.1", "port": api_port, "token": token,
+                              "public_reads": False, "max_upload": 64, "state_dir": state_dir}
+        self.url = f"http://127.0.0.1:{api_port}"
+        self.token = token
+        self.daemon = None
+        self._loop = None
+        self._thread = None
+        self._stopped = None
+
+    def start(self, timeout: float = 10.0) -> "DaemonInThread":
+        import asyncio
+        import threading
+
+        ready = threading.Event()
+        failure: List[BaseException] = []
+
+        async def main() -> None:
+            from sublayer.daemon.api import start_api
+            from sublayer.daemon.service import Daemon
+
+            self._stopped = asyncio.Event()
+            try:
+                self.daemon = Daemon(self.config)
+                await self.daemon.start()
+                runner = await start_api(self.daemon, self.config)
+            except BaseException as e:  # reported to the caller of start()
+                failure.append(e)
+                ready.set()
+                return
+            ready.set()
+            try:
+                await self._stopped.wait()
+            finally:
+                await runner.cleanup()
+                await self.daemon.stop()
+
+        def run() -> None:
+            self._loop = asyncio.new_event_loop()
+            self._loop.run_until_complete(main())
+            self._loop.close()
+
+        self._thread = threading.Thread(target=run, name="sublayer-daemon-test", daemon=True)
+        self._thread.start()
+        if not ready.wait(timeout):
+            raise TimeoutError("daemon did not start")
+        if failure:
+            raise failure[0]
+        return self
+
+    def status(self) -> Dict[str, Any]:
+        import requests
+
+        response = requests.get(self.url + "/api/status", headers={"X-Api-Key": self.token}, timeout=5)
+        response.raise_for_status()
+        return response.json()
+
+    def stop(self) -> None:
+        if self._loop is not None and self._stopped is not None and self._thread.is_alive():
+            self._loop.call_soon_threadsafe(self._stopped.set)
+            self._thread.join(10)

@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from octoprint_env import OctoPrintServer, octoprint_available, sha1, wait_for
+from octoprint_env import OctoPrintServer, free_port, octoprint_available, sha1, wait_for
 
 pytestmark = pytest.mark.e2e
 
@@ -32,7 +32,11 @@ def server(tmp_path_factory):
     if reason:
         require(reason)
     basedir = str(tmp_path_factory.mktemp("octoprint"))
-    s = OctoPrintServer(basedir)
+    live = {"link": os.path.join(basedir, "link"), "printer": os.path.join(basedir, "printer"),
+            "api_port": free_port(), "token": "e2e-daemon-token"}
+    s = OctoPrintServer(basedir, plugin_settings={"daemon": {
+        "url": f"http://127.0.0.1:{live['api_port']}", "token": live["token"], "link": live["link"]}})
+    s.live = live
     try:
         s.start()
     except Exception as e:
@@ -127,3 +131,128 @@ def test_pair_chosen_through_the_api(server):
     info = processed(server, "plate.aa.gcode")
     assert info["sublayer"]["mesh"] == "model_v2.stl"
     assert server.file_info("plate.gcode")["sublayer"]["chosen_mesh"] == "model_v2.stl"
+
+
+# ---------------------------------------------------------------- live: OctoPrint -> daemon -> Virtual Printer
+
+
+def _extrusions(lines):
+    return [l for l in lines if l.startswith("G1") and " E" in l and " E-" not in l]
+
+
+@pytest.fixture(scope="module")
+def live(server, tmp_path_factory):
+    """One print through the daemon: mesh sent on start, pause, resume, cancel; what each saw."""
+    import importlib.util
+
+    if importlib.util.find_spec("sublayer.daemon.service") is None:
+        require("the daemon (sublayer.daemon.service) is not installed")
+    import sys
+
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from peers.virtual_printer import VirtualPrinterPeer
+
+    from octoprint_env import DaemonInThread
+
+    tmp = tmp_path_factory.mktemp("live")
+    d = server.live
+    peer = VirtualPrinterPeer(d["printer"])
+    daemon = DaemonInThread(
+        {"printer": {"port": d["printer"], "baudrate": 250000, "rx_buffer": 0, "timeout": 5,
+                     "reconnect_interval": 0.1},
+         "host": {"link": d["link"], "group": None},
+         "buffer": {"max_layers": 2, "max_lines": 20000, "layer_deadline": 0.5,
+                    "immediate": ["M112", "M108", "M410", "M105", "M114", "M115", "M119", "M27", "M155"],
+                    "cancel_markers": []}},
+        d["api_port"], d["token"], str(tmp / "state"),
+    )
+    record = {}
+    try:
+        daemon.start()
+        ports_before = server.get("/api/connection").json()["options"]["ports"]
+        r = server.post("/api/settings", json={"plugins": {"sublayer": {"mode": "live"}}})
+        assert r.status_code == 200, r.text
+        record["ports"] = (ports_before, server.get("/api/connection").json()["options"]["ports"])
+
+        # The Virtual Printer really waits for heaters; the serial path is what is under test.
+        with open(os.path.join(GCODE, "dome_h0.2_prusa_rel.gcode")) as f:
+            text = f.read().replace("M109", "M104").replace("M190", "M140")
+        job = tmp / "dome_live.gcode"
+        job.write_text(text)
+        server.upload(os.path.join(MESHES, "dome.stl"), name="dome_live.stl")
+        server.upload(str(job))
+        record["source_z"] = {round(float(w[1:]), 3) for l in text.splitlines() if l.startswith("G1")
+                              for w in l.split(";")[0].split() if w.startswith("Z")}
+
+        r = server.post("/api/connection", json={"command": "connect", "port": d["link"], "baudrate": 250000})
+        assert r.status_code == 204, r.text
+        wait_for(lambda: server.get("/api/connection").json()["current"]["state"] == "Operational",
+                 20, 0.1, "OctoPrint operational on the daemon's link")
+        r = server.post("/api/files/local/dome_live.gcode", json={"command": "select", "print": True})
+        assert r.status_code == 204, r.text
+        wait_for(lambda: daemon.status()["job"]["mesh"], 10, 0.05, "the mesh at the daemon")
+        record["mesh"] = daemon.status()["job"]["mesh"]
+
+        wait_for(lambda: len(_extrusions(peer.received)) > 50, 20, 0.02, "the print to reach the printer")
+        server.post("/api/job", json={"command": "pause", "action": "pause"})
+        record["paused"] = wait_for(lambda: daemon.status()["job"]["paused"], 10, 0.05, "daemon paused")
+        server.post("/api/job", json={"command": "pause", "action": "resume"})
+        wait_for(lambda: not daemon.status()["job"]["paused"], 10, 0.05, "daemon resumed")
+        record["resumed"] = True
+
+        import importlib.util as u
+
+        if u.find_spec("sublayer.core.stream") is not None:
+            wait_for(lambda: daemon.status()["counters"]["layers_processed"] > 0, 30, 0.05,
+                     "a layer anti-aliased by the daemon")
+        record["status_before_cancel"] = daemon.status()
+        record["received_before_cancel"] = len(peer.received)
+
+        t0 = time.monotonic()
+        r = server.post("/api/job", json={"command": "cancel"})
+        assert r.status_code == 204, r.text
+        messages = lambda: [e["message"] for e in daemon.status()["log"]]  # noqa: E731
+        wait_for(lambda: any("job cancelled (API)" in m for m in messages()), 10, 0.02, "the daemon's cancel")
+        record["cancel_seen_s"] = time.monotonic() - t0
+        time.sleep(max(0.0, 1.0 - (time.monotonic() - t0)))
+        record["extrusions_at_1s"] = len(_extrusions(peer.received))
+        time.sleep(1.0)
+        record["extrusions_at_2s"] = len(_extrusions(peer.received))
+        record["total_extrusions"] = len(_extrusions(text.splitlines()))
+        record["received"] = list(peer.received)
+        record["status"] = daemon.status()
+        server.post("/api/connection", json={"command": "disconnect"})
+    finally:
+        daemon.stop()
+        peer.close()
+    return record
+
+
+def test_live_mode_offers_the_daemon_link(server, live):
+    before, after = live["ports"]
+    assert server.live["link"] not in before
+    assert server.live["link"] in after
+
+
+def test_print_start_sends_the_mesh_and_pause_resume_reach_the_daemon(live):
+    assert live["mesh"]["name"] == "dome_live.stl"
+    assert live["paused"] and live["resumed"]
+
+
+def test_cancel_drops_the_daemon_buffer_and_stops_the_printer_within_a_second(live):
+    print(f"cancel seen by the daemon after {live['cancel_seen_s']:.3f} s; extrusions at 1 s "
+          f"{live['extrusions_at_1s']}, at 2 s {live['extrusions_at_2s']} of {live['total_extrusions']}")
+    assert live["cancel_seen_s"] < 5
+    assert live["extrusions_at_1s"] == live["extrusions_at_2s"], "the printer kept extruding after cancel"
+    assert live["extrusions_at_2s"] < live["total_extrusions"]
+
+
+def test_printer_received_anti_aliased_lines(live):
+    import importlib.util
+
+    if importlib.util.find_spec("sublayer.core.stream") is None:
+        pytest.xfail("the daemon's engine (sublayer.core.stream) has not landed: the daemon passes through")
+    assert live["status_before_cancel"]["counters"]["layers_processed"] > 0
+    z = {round(float(w[1:]), 3) for l in live["received"] if l.startswith("G1")
+         for w in l.split("*")[0].split() if w.startswith("Z")}
+    assert z - live["source_z"], "no Z the slicer did not write reached the printer"
