@@ -77,6 +77,9 @@ class PrinterSide:
         self._rewind: deque[Entry] = deque()
         self._immediate: deque[str] = deque()
         self._swallow = 0
+        self._stale = 0              # resend requests still expected from lines sent before a rewind
+        self._rewound_to = -1
+        self.max_inflight = 0
         self._ok_after_resend: Optional[bool] = None   # detected at the first resend
         self._resend_hold: Optional[asyncio.TimerHandle] = None
         self._inbuf = b""
@@ -140,6 +143,7 @@ class PrinterSide:
         self._immediate.clear()
         self._history.clear()
         self._swallow = 0
+        self._stale = 0
         if self._resend_hold:
             self._resend_hold.cancel()
             self._resend_hold = None
@@ -250,6 +254,7 @@ class PrinterSide:
     def _put(self, e: Entry, data: bytes) -> None:
         e.nbytes = len(data)
         self._inflight.append(e)
+        self.max_inflight = max(self.max_inflight, len(self._inflight))
         self._write(data)
 
     def _write(self, data: bytes) -> None:
@@ -333,6 +338,7 @@ class PrinterSide:
             return
         if not self._inflight:
             return
+        self._stale = 0   # the printer is past every line sent before the last rewind
         e = self._inflight.popleft()
         if "T:" in text:
             self.temperatures.update(parse_temperatures(text))
@@ -346,19 +352,32 @@ class PrinterSide:
         self.handler.printer_progress()
 
     def _on_resend(self, n: int) -> None:
+        """Rewind to line n, unless this request is a stale one.
+
+        Lines already in flight behind a refused line are refused too (each with its own
+        Resend: n), and they all arrive before the answer to our retransmission, because the
+        printer reads in order. So after a rewind, up to `_stale` requests for the same line
+        are echoes and are ignored; the first real ok ends that window.
+        """
         self.counters["resends"] += 1
         if self.state == "connecting":
             self._hello()
             return
-        if n >= self._next or n not in self._history:
-            if n < self._next:
+        echo = self._stale > 0 and n == self._rewound_to
+        if echo:
+            self._stale -= 1
+        if echo or n >= self._next or n not in self._history:
+            if not echo and n < self._next and self._history:
                 log.error("printer asked for line %d, no longer in the history", n)
-                self.handler.printer_lost(f"printer asked to resend line {n}, which is gone")
                 self._forget()
+                self.handler.printer_lost(f"printer asked to resend line {n}, which is gone")
             if self._ok_after_resend:
                 self._swallow += 1
             return
-        self._inflight = deque(e for e in self._inflight if e.number is None or e.number < n)
+        kept = deque(e for e in self._inflight if e.number is None or e.number < n)
+        self._stale = max(0, sum(1 for e in self._inflight if e.number is not None and e.number >= n) - 1)
+        self._rewound_to = n
+        self._inflight = kept
         self._rewind = deque(self._history[k] for k in range(n, self._next) if k in self._history)
         if self._ok_after_resend is None:
             self._resend_hold = self._loop.call_later(RESEND_OK_GRACE, self._resend_timeout)

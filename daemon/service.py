@@ -189,7 +189,8 @@ class Daemon:
     def host_emergency(self, raw: bytes) -> None:
         self.printer.emergency(raw)
         dropped = self.assembler.cancel()
-        self.job.update(active=False, paused=False)
+        # the board is halted: what the host still sends of this job is dropped until its M110
+        self.job.update(active=False, paused=False, aborted=True)
         self.printer.paused = False
         log.error("M112 from the host: sent to the printer; %d buffered line(s) dropped", dropped)
         self.host.send(f"echo:sublayer: M112 sent to the printer, {dropped} buffered line(s) dropped")

@@ -1,9 +1,10 @@
 """A test-side printer with precise control: instant ok, Marlin's N/checksum rules, and faults.
 
 It records every accepted command in order (`received`) and every raw line (`raw`). Faults:
-`resend_at` (refuse a line once with Error + Resend + ok), `hold` (stop answering, so the daemon's
-buffer fills), `reset()` (board reset: `start`, numbering forgotten), `vanish()`/`restore()`
-(the port disappears and comes back at the same path), `halt_on_m112`.
+`resend_at` (refuse a line once with Error + Resend + ok), `drop_ok_at` (accept a line but lose
+its ok), `hold` (accept lines but send no ok, so the daemon's buffer fills), `reset()` (board
+reset: `start`, numbering forgotten), `vanish()`/`restore()` (the port disappears and comes back
+at the same path), `say()` (any output, e.g. an error). M112 halts it.
 """
 from __future__ import annotations
 
@@ -25,16 +26,17 @@ def _checksum(data: bytes) -> int:
 
 
 class RawPrinter:
-    def __init__(self, link: str, resend_at: Iterable[int] = (), greet: bool = True) -> None:
+    def __init__(self, link: str, resend_at: Iterable[int] = (), drop_ok_at: Iterable[int] = ()) -> None:
         self.link = link
         self.resend_at = set(resend_at)
+        self.drop_ok_at = set(drop_ok_at)
         self.received: list[str] = []
         self.raw: list[bytes] = []
         self.hold = threading.Event()
         self.halted = False
         self.last_n = 0
         self.errors = 0
-        self.greet = greet
+        self.held = 0     # oks not sent while hold was set
         self._lock = threading.Lock()
         self._open()
 
@@ -82,6 +84,17 @@ class RawPrinter:
             if os.path.islink(self.link):
                 os.unlink(self.link)
 
+    def release(self) -> None:
+        """End a hold: the withheld oks go out."""
+        with self._lock:
+            self.hold.clear()
+            self._say(b"ok\n" * self.held)
+            self.held = 0
+
+    def say(self, text: str) -> None:
+        with self._lock:
+            self._say(text.encode() + b"\n")
+
     def _say(self, data: bytes) -> None:
         try:
             os.write(self.master, data)
@@ -91,7 +104,6 @@ class RawPrinter:
     # ---- protocol ------------------------------------------------------------------------
     def _run(self, fd: int) -> None:
         buf = b""
-        greeted = False
         while self._alive:
             try:
                 data = os.read(fd, 4096)
@@ -100,13 +112,9 @@ class RawPrinter:
                     return
                 time.sleep(0.01)   # nobody has the slave open yet
                 continue
-            if not greeted and self.greet:
-                greeted = True
             buf += data
             *lines, buf = buf.split(b"\n")
             for line in lines:
-                while self.hold.is_set() and self._alive and b"M112" not in line:
-                    time.sleep(0.005)
                 with self._lock:
                     self._line(line.strip())
 
@@ -134,6 +142,10 @@ class RawPrinter:
                 self.resend_at.discard(n)
                 return self._error(b"checksum mismatch")
             self.last_n = n
+            if n in self.drop_ok_at:
+                self.drop_ok_at.discard(n)
+                self.received.append(body[m.end():].decode().strip())
+                return
         else:
             command = line.decode().strip()
         if command.startswith("M110"):
@@ -142,7 +154,9 @@ class RawPrinter:
             self._say(b"ok\n")
             return
         self.received.append(command)
-        if command.startswith("M105"):
+        if self.hold.is_set():
+            self.held += 1
+        elif command.startswith("M105"):
             self._say(b"ok T:21.0 /0.0 B:20.5 /0.0\n")
         elif command.startswith("M115"):
             self._say(b"FIRMWARE_NAME:RawTestPrinter PROTOCOL_VERSION:1.0\nok\n")
