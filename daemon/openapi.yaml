@@ -37,7 +37,7 @@ paths:
         - name: name
           in: path
           required: true
-          schema: {type: string}
+          schema: {type: string, pattern: "^[A-Za-z0-9_-][A-Za-z0-9._-]*$"}
       responses:
         "200":
           description: The asset
@@ -54,7 +54,7 @@ paths:
           description: OpenAPI 3 description
           content:
             application/yaml:
-              schema: {type: string}
+              schema: {type: object}
   /api/status:
     get:
       summary: Connection states, job, temperatures, counters, last layer's engine statistics
