@@ -1,0 +1,181 @@
+"""Anti-aliasing properties on programs made in code over an analytic wedge, and on fixtures."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+from sublayer.core import antialias, emit, gcode, layers, pipeline
+from sublayer.core.antialias import Params
+from sublayer.core.config import defaults
+from sublayer.core.raycast import Caster
+
+from gcode_gen import layer_program, wedge_mesh, zigzag
+
+ROOT = Path(__file__).resolve().parent.parent
+WEDGE = wedge_mesh()
+CASTER = Caster(np.asarray(WEDGE.vertices), np.asarray(WEDGE.faces), backend="numpy")
+
+
+def wedge_top(x):
+    return 2.0 + np.asarray(x) * np.tan(np.radians(10.0))
+
+
+def run(text: str, params: Params, reorder: bool = False):
+    prog = gcode.parse(text)
+    lay = layers.split(prog)
+    eng = pipeline.Engine(CASTER, params, dict(defaults()["order"]))
+    out, stats = pipeline.process_program(prog, eng, reorder=reorder)
+    return prog, lay, out, stats
+
+
+def per_layer(prog, lay, params, reorder=False):
+    """Run the engine layer by layer and keep each layer's output and path set."""
+    eng = pipeline.Engine(CASTER, params, dict(defaults()["order"]))
+    state, below, res = emit.PrinterState(), None, []
+    for k in range(1, len(lay)):
+        a, b = int(lay.start[k]), int(lay.stop[k])
+        r, state, below = eng.layer(prog, a, b, float(lay.z[k]), float(lay.h[k]), state, below, reorder)
+        res.append((k, a, b, r))
+    return res
+
+
+def layered_job(h: float, rel: bool, spacing: float, angle_x: bool, top: float = 4.2):
+    zs = list(np.round(np.arange(h, top + 1e-9, h), 4))
+    paths = [[zigzag(0.5, 11.5, 0.5, 8.5, spacing, along_x=(angle_x if k % 2 else not angle_x))]
+             for k in range(len(zs))]
+    return layer_program(paths, zs, relative_e=rel), zs
+
+
+def is_subsequence(small, big) -> bool:
+    it = iter(big)
+    return all(any(x == y for y in it) for x in small)
+
+
+JOB = st.fixed_dictionaries({
+    "h": st.sampled_from([0.2, 0.3, 0.6]), "rel": st.booleans(),
+    "spacing": st.floats(0.6, 2.5), "angle_x": st.booleans(), "overlap": st.booleans(),
+})
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(job=JOB)
+def test_output_z_within_bounds(job):
+    text, zs = layered_job(job["h"], job["rel"], job["spacing"], job["angle_x"])
+    params = Params(overlap=job["overlap"])
+    prog = gcode.parse(text)
+    lay = layers.split(prog)
+    lo, hi = params.delta_bounds(job["h"])
+    state = gcode.State()
+    for k, a, b, r in per_layer(prog, lay, params):
+        start = gcode.parse(prog.lines[:a]).end
+        out = gcode.parse(r.lines, start=start)
+        ext = out.extruding
+        z = out.xyz[ext, 2]
+        assert (z >= lay.z[k] + lo - 1e-6).all() and (z <= lay.z[k] + hi + 1e-6).all()
+        assert (z >= lay.z[k] - job["h"] / 2 - 1e-6).all() and (z <= lay.z[k] + job["h"] / 2 + 1e-6).all()
+        mv = (out.kind == gcode.MOVE) & ~ext
+        travel = mv & (np.linalg.norm(out.xyz[:, :2] - out.start_xyz[:, :2], axis=1) > 1e-9)
+        tz = out.xyz[travel, 2]
+        # Travels never go below the layer and never higher than a lift over raised beads.
+        assert (tz >= lay.z[k] - 1e-6).all()
+        assert (tz <= lay.z[k] + hi + params.clearance + 1e-6).all()
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(job=JOB)
+def test_extrusion_follows_thickness(job):
+    text, zs = layered_job(job["h"], job["rel"], job["spacing"], job["angle_x"])
+    params = Params(overlap=False)
+    prog = gcode.parse(text)
+    lay = layers.split(prog)
+    h = job["h"]
+    for k, a, b, r in per_layer(prog, lay, params):
+        ps = r.pathset
+        for p in range(len(ps)):
+            sl = ps.path(p)
+            xyz, e, d = ps.xyz[sl], ps.e[sl][1:], ps.delta[sl]
+            seg = np.linalg.norm(np.diff(xyz[:, :2], axis=0), axis=1)
+            ok = seg > 1e-6
+            rate = e[ok] / seg[ok]
+            expect = 0.05 * (2 * h + d[:-1][ok] + d[1:][ok]) / (2 * h)   # gcode_gen's 0.05 mm/mm
+            # Merged pieces agree in thickness to the merge tolerance, so that bounds the error.
+            assert np.allclose(rate, expect, rtol=params.merge_tol / h + 2e-4, atol=2e-6)
+        # At the text level too: the output's total equals the path sets' total.
+        start = gcode.parse(prog.lines[:a]).end
+        out = gcode.parse(r.lines, start=start)
+        src_ext = prog.de[a:b][prog.extruding[a:b]].sum()
+        moved = sum(ps.e[ps.path(p)].sum() - prog.de[ps.line_start[p]:ps.line_stop[p]].sum()
+                    for p in range(len(ps)) if ps.touched[p])
+        assert out.de[out.extruding].sum() == pytest.approx(src_ext + moved, rel=1e-4, abs=1e-4)
+
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(job=JOB)
+def test_untouched_lines_verbatim_and_e_consistent(job):
+    text, zs = layered_job(job["h"], job["rel"], job["spacing"], job["angle_x"])
+    prog, lay, out, stats = run(text, Params(overlap=job["overlap"]))
+    assert stats["vertices_displaced"] > 0
+    outp = gcode.parse(out)
+    # Lines of paths that were rewritten are gone; every other source line is there, in order.
+    res = per_layer(prog, lay, Params(overlap=job["overlap"]))
+    replaced = np.zeros(len(prog), bool)
+    for k, a, b, r in res:
+        ps = r.pathset
+        for p in np.nonzero(ps.touched)[0]:
+            replaced[ps.line_start[p]:ps.line_stop[p]] = True
+    kept = [l for l, rep in zip(prog.lines, replaced) if not rep]
+    assert is_subsequence(kept, out)
+    # The printer's extruder count ends where the file's does (G92 resync in absolute mode).
+    if not job["rel"]:
+        assert outp.e_file[-1] == pytest.approx(prog.e_file[-1], abs=1e-4)
+    # Retractions and unretractions are untouched: same count, same amounts.
+    retr_in = prog.de[(prog.de < 0)]
+    retr_out = outp.de[(outp.de < 0) & (outp.kind == gcode.MOVE)]
+    assert sorted(np.round(retr_in, 4)) == sorted(np.round(retr_out, 4))
+
+
+def test_no_engine_is_byte_identical():
+    text = (ROOT / "fixtures/gcode/wedge10_h0.6_prusa_rel.gcode").read_text()
+    prog = gcode.parse(text)
+    out, _ = pipeline.process_program(prog, None)
+    assert gcode.join(out, prog.crlf) == text
+
+
+def test_vertices_land_on_the_surface():
+    text, zs = layered_job(0.6, True, 1.0, True)
+    prog = gcode.parse(text)
+    lay = layers.split(prog)
+    params = Params()
+    lo, hi = params.delta_bounds(0.6)
+    for k, a, b, r in per_layer(prog, lay, params):
+        ps = r.pathset
+        moved = np.abs(ps.delta) > 1e-6
+        inside = (ps.delta > lo + 1e-6) & (ps.delta < hi - 1e-6)
+        sel = moved & inside
+        # Unclamped displaced vertices sit on the analytic wedge top within 1 um.
+        assert np.allclose(ps.xyz[sel, 2], wedge_top(ps.xyz[sel, 0]), atol=2e-3)
+
+
+def test_line_count_stays_near_input():
+    text, zs = layered_job(0.6, True, 1.0, False)   # lines across the slope
+    prog, lay, out, stats = run(text, Params())
+    assert stats["lines_out"] < 1.6 * stats["lines_in"]
+
+
+def test_feed_slows_where_height_changes():
+    text, zs = layered_job(0.6, True, 1.0, True)
+    prog = gcode.parse(text)
+    lay = layers.split(prog)
+    params = Params(f_min=780.0)
+    for k, a, b, r in per_layer(prog, lay, params):
+        ps = r.pathset
+        if not ps.touched.any():
+            continue
+        pv = np.nonzero(np.concatenate([[False], np.diff(np.repeat(np.arange(len(ps)), np.diff(ps.off))) == 0]))[0]
+        dd = np.abs(ps.delta[pv] - ps.delta[pv - 1])
+        f = ps.f[pv]
+        assert (f[dd > 1e-3] < 1800).all() and (f[dd < 1e-9] == 1800).all()
+        assert (f >= 780 - 1e-6).all()
