@@ -40,6 +40,7 @@ printer:
   rx_buffer: 0          # bytes of the firmware's receive buffer for character counting; 0 = ping-pong (one line in flight)
   timeout: 30           # s without an answer before probing the printer with M105
   reconnect_interval: 2 # s between attempts to reopen a vanished port
+  virtual_speedup: 20   # x, how much faster than real time the built-in virtual printer (port "virtual") runs moves and heats
 
 host:
   link: /run/sublayer/printer   # path of the symlink to the pty that the print host opens as its printer

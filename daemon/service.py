@@ -102,7 +102,7 @@ class Daemon:
         port = self.port
         if port == "virtual":
             from .simprinter import SimPrinter
-            self.sim = SimPrinter(**self.config.get("simprinter", {}))
+            self.sim = SimPrinter(speedup=float(pc.get("virtual_speedup", 20)))
             self.sim.start()
             port = self.sim.slave_path
         self.link = open_pty(self.link_path, hc.get("group"))
@@ -339,6 +339,8 @@ async def run_daemon(config: dict, mesh_path: Optional[str] = None, transform: s
     try:
         await stop.wait()
     finally:
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.remove_signal_handler(sig)
         log.info("stopping")
         await daemon.stop()
     return 0
