@@ -308,13 +308,15 @@ async def get_layer(request: web.Request) -> web.Response:
     if not re.fullmatch(r"\d{1,9}", raw):
         return error(400, "bad_layer", f"layer index must be a non-negative integer, got {raw[:40]!r}")
     n = int(raw)
-    record = request.app[DAEMON].layer_detail(n)
+    daemon = request.app[DAEMON]
+    record = daemon.layer_detail(n)
+    prev = daemon.layer_detail(n - 1) if n > 0 and record is not None else None
     cache = request.app[LAYER_CACHE]
     key = (n, id(record))
     detail = cache.get(key, (None, None))[1]
     if detail is None and record is not None:
         # G-code -> paths is ~10 ms per 1,000 lines: off the loop that feeds the printer
-        detail = await asyncio.get_running_loop().run_in_executor(None, api_shapes.layer_detail, record, n)
+        detail = await asyncio.get_running_loop().run_in_executor(None, api_shapes.layer_detail, record, n, prev)
         cache[key] = (record, detail)     # holding the record keeps its id() unique
         while len(cache) > 8:
             cache.pop(next(iter(cache)))

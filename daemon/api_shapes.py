@@ -9,6 +9,7 @@ Records already in the published shape pass through unchanged.
 """
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any, Mapping, Optional
 
 import numpy as np
@@ -59,18 +60,25 @@ def _is_paths(value: Any) -> bool:
     return isinstance(value, list) and (not value or isinstance(value[0], (list, tuple)))
 
 
-def _paths(lines: list) -> list[np.ndarray]:
-    """Runs of extruding moves as (k, 3) polylines. The position before the layer's first move
-    is unknown (NaN) and the E mode is guessed from the E values, since a layer alone says neither."""
-    def parse(rel: bool) -> gcode.Program:
-        nan = float("nan")
-        return gcode.parse(list(lines), start=gcode.State(x=nan, y=nan, z=nan, rel_e=rel))
+def _unknown_start() -> gcode.State:
+    nan = float("nan")
+    return gcode.State(x=nan, y=nan, z=nan)
 
-    prog = parse(False)
+
+def _parse(lines: list, start: gcode.State) -> gcode.Program:
+    """Parse a layer alone, whose E mode was set long before it: guessed from the E values
+    (relative E read as absolute flips sign from move to move; absolute E only grows)."""
+    prog = gcode.parse(list(lines), start=replace(start, rel_e=False))
     with_e = ((prog.kind == gcode.MOVE) | (prog.kind == gcode.ARC)) & prog.has_e
-    # relative E read as absolute flips sign from move to move; absolute E only grows
     if with_e.any() and np.mean(prog.de[with_e] > 0) < 0.8:
-        prog = parse(True)
+        prog = gcode.parse(list(lines), start=replace(start, rel_e=True))
+    return prog
+
+
+def _paths(lines: list, start: gcode.State) -> list[np.ndarray]:
+    """Runs of extruding moves as (k, 3) polylines. Where the layer starts is the end of the
+    previous layer's lines when the daemon still has them, else unknown (NaN)."""
+    prog = _parse(lines, start)
     start, end = prog.start_xyz, prog.xyz
     moved = np.einsum("ij,ij->i", end[:, :2] - start[:, :2], end[:, :2] - start[:, :2]) > 1e-12
     ext = ((prog.kind == gcode.MOVE) | (prog.kind == gcode.ARC)) & prog.has_e & (prog.de > 0) & moved
@@ -98,13 +106,19 @@ def _nominal_z(raw: Mapping, before: list[np.ndarray], after: list[np.ndarray]) 
     return 0.0
 
 
-def layer_detail(raw: Optional[Mapping], n: int) -> Optional[dict]:
+def layer_detail(raw: Optional[Mapping], n: int, prev: Optional[Mapping] = None) -> Optional[dict]:
+    """LayerDetail of layer n from the daemon's record; `prev` is layer n-1's record, if kept."""
     if raw is None:
         return None
     if _is_paths(raw.get("after")) and "delta" in raw:
         return {"n": n, **raw}
-    before = _paths(raw.get("before") or [])
-    after = _paths(raw.get("after") or [])
+
+    def start(key: str) -> gcode.State:
+        lines = (prev or {}).get(key)
+        return _parse(lines, _unknown_start()).end if lines and not _is_paths(lines) else _unknown_start()
+
+    before = _paths(raw.get("before") or [], start("before"))
+    after = _paths(raw.get("after") or [], start("after"))
     z = _nominal_z(raw, before, after)
     for p in before + after:
         p[~np.isfinite(p[:, 2]), 2] = z

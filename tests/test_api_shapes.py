@@ -75,3 +75,15 @@ def test_published_shape_passes_through():
     raw = {"n": 1, "z": 0.3, "before": [[[0, 0, 0.3], [1, 0, 0.3]]], "after": [[[0, 0, 0.4], [1, 0, 0.3]]],
            "delta": [[0.1, 0]]}
     assert api_shapes.layer_detail(raw, 1) == raw
+
+
+def test_previous_layer_gives_start_position_and_z():
+    # Cura sets a layer's Z at the end of the previous layer: without it the Z is unknown
+    prev, lines = _layer("wedge10_h0.6_cura_abs.gcode", 4), _layer("wedge10_h0.6_cura_abs.gcode", 5)
+    alone = api_shapes.layer_detail({"index": 5, "before": lines, "after": lines}, 5)
+    joined = api_shapes.layer_detail({"index": 5, "before": lines, "after": lines}, 5,
+                                     prev={"index": 4, "before": prev, "after": prev})
+    assert alone["z"] == 0.0
+    assert joined["z"] == pytest.approx(3.6)
+    # the first path now starts where the previous layer's last move ended
+    assert sum(map(len, joined["after"])) == sum(map(len, alone["after"])) + 1

@@ -246,6 +246,11 @@ function drawChart(canvas, series, opts) {
       pen = true;
     }
     ctx.stroke();
+    const last = s.points[s.points.length - 1];       // a lone sample still shows
+    if (last && last[1] !== null && last[1] !== undefined && isFinite(last[1])) {
+      ctx.fillStyle = s.color;
+      ctx.beginPath(); ctx.arc(X(last[0]), Y(last[1]), 2.5, 0, 2 * Math.PI); ctx.fill();
+    }
   }
 }
 
