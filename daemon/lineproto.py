@@ -15,9 +15,10 @@ from typing import Iterable, Optional
 _NUMBER = re.compile(rb"^\s*N(-?\d+)\s*")
 _CODE = re.compile(r"^([GMTD])\s*(\d+)", re.IGNORECASE)
 _PARAM_N = re.compile(r"\bN\s*(-?\d+)")
-# M112 anywhere a command can start (after an optional line number), like Marlin's emergency
-# parser: it scans raw bytes before any checksum is checked.
-_M112 = re.compile(rb"(?:^|[\s\n])(?:N-?\d+\s*)?M112(?!\d)")
+# M112 where a command starts (after an optional line number), like Marlin's emergency parser:
+# it looks at the raw bytes before any checksum is checked, but never inside a command's text
+# (so `M117 press M112` is no emergency stop).
+_M112 = re.compile(rb"^\s*(?:N-?\d+\s*)?M112(?![0-9])")
 
 
 def checksum(data: bytes) -> int:
@@ -102,8 +103,8 @@ def n_param(command: str) -> Optional[int]:
 
 
 def has_m112(raw: bytes) -> bool:
-    """True if an emergency stop appears in these raw bytes (checksum not checked)."""
-    return _M112.search(raw) is not None
+    """True if this raw line (without its newline) is an emergency stop (checksum not checked)."""
+    return _M112.match(raw) is not None
 
 
 def immediate_set(codes: Iterable[str]) -> frozenset[str]:

@@ -1,0 +1,129 @@
+"""Marlin line protocol pieces: numbering, checksums, comments, M112 spotting, and the
+firmware face's answers to any byte sequence (it never raises, never forwards a bad line)."""
+from __future__ import annotations
+
+import os
+
+from hypothesis import given, settings, strategies as st
+
+from sublayer.daemon import lineproto
+from sublayer.daemon.hostside import HostSide
+from sublayer.daemon.ptylink import open_pty
+
+commands = st.text(st.characters(min_codepoint=33, max_codepoint=126, blacklist_characters=";*"),
+                   min_size=1, max_size=60).map(lambda s: "G1 " + s)
+
+
+@given(st.integers(0, 10**7), commands)
+def test_formatted_lines_parse_back(n, command):
+    line = lineproto.format_line(n, command).rstrip(b"\n")
+    hl = lineproto.parse_host_line(line)
+    assert (hl.status, hl.number, hl.command) == ("ok", n, command.strip())
+
+
+@given(st.integers(0, 10**5), commands, st.data())
+def test_any_single_byte_change_is_caught(n, command, data):
+    line = bytearray(lineproto.format_line(n, command).rstrip(b"\n"))
+    star = line.rindex(b"*")
+    i = data.draw(st.integers(0, star - 1))
+    new = data.draw(st.integers(32, 126).filter(lambda b: b != line[i]))
+    line[i] = new
+    hl = lineproto.parse_host_line(bytes(line))
+    assert hl.status != "ok" or (hl.number, hl.command) != (n, command.strip())
+    if hl.status == "ok":   # only possible when the change moved the checksum's '*'
+        assert new == ord("*")
+
+
+@given(st.binary(max_size=200))
+def test_parse_never_raises(raw):
+    hl = lineproto.parse_host_line(raw)
+    assert hl.status in {"ok", "empty", "bad_checksum", "no_checksum", "checksum_unnumbered",
+                         "bad_number", "non_ascii"}
+
+
+def test_comments_and_codes():
+    assert lineproto.strip_comment("G1 X1 ; move") == "G1 X1"
+    assert lineproto.command_code("m105") == "M105" and lineproto.command_code("G01 X1") == "G1"
+    assert lineproto.n_param("M110 N-1") == -1 and lineproto.n_param("M110") is None
+    assert lineproto.parse_host_line(b"; only").status == "empty"
+
+
+def test_m112_spotting():
+    assert lineproto.has_m112(b"M112")
+    assert lineproto.has_m112(lineproto.format_line(7, "M112").rstrip())
+    assert lineproto.has_m112(b"N7 M112*99")          # bad checksum: still an emergency
+    assert not lineproto.has_m112(b"M1120")
+    assert not lineproto.has_m112(b"M117 press M112 to stop")
+
+
+class Recorder:
+    def __init__(self):
+        self.commands, self.immediates, self.emergencies, self.resets = [], [], [], 0
+
+    def host_emergency(self, raw):
+        self.emergencies.append(raw)
+
+    def host_command(self, command):
+        self.commands.append(command)
+        return True
+
+    def host_immediate(self, command):
+        self.immediates.append(command)
+
+    def host_reset(self):
+        self.resets += 1
+
+
+def _hostside():
+    link = open_pty()
+    rec = Recorder()
+    return HostSide(link, lineproto.immediate_set(["M105", "M112"]), rec), rec, link
+
+
+def _answers(link) -> list[str]:
+    out = b""
+    try:
+        while True:
+            out += os.read(link.keeper, 65536)
+    except BlockingIOError:
+        pass
+    return out.decode().splitlines()
+
+
+def test_marlin_answers():
+    host, rec, link = _hostside()
+    os.set_blocking(link.keeper, False)
+    try:
+        host.handle_line(lineproto.format_line(0, "M110 N0").rstrip())
+        host.handle_line(lineproto.format_line(1, "G1 X1").rstrip())
+        host.handle_line(lineproto.format_line(3, "G1 X3").rstrip())            # skipped 2
+        host.handle_line(b"N2 G1 X2*0")                                          # bad checksum
+        host.handle_line(b"N2 G1 X2")                                            # no checksum
+        host.handle_line(b"")                                                    # nothing
+        host.handle_line(lineproto.format_line(2, "G1 X2").rstrip())
+        host.handle_line(b"M105")
+        assert rec.commands == ["G1 X1", "G1 X2"] and rec.immediates == ["M105"] and rec.resets == 1
+        assert _answers(link) == [
+            "ok", "ok",
+            "Error:Line Number is not Last Line Number+1, Last Line: 1", "Resend: 2", "ok",
+            "Error:checksum mismatch, Last Line: 1", "Resend: 2", "ok",
+            "Error:No Checksum with line number, Last Line: 1", "Resend: 2", "ok",
+            "ok"]
+        host.owed_oks = 0
+    finally:
+        link.close()
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.binary(max_size=80), max_size=20))
+def test_firmware_face_never_forwards_garbage(lines):
+    host, rec, link = _hostside()
+    os.set_blocking(link.keeper, False)
+    try:
+        for raw in lines:
+            host.handle_line(raw)
+            _answers(link)
+        for c in rec.commands:
+            assert c and c == c.strip() and ";" not in c and c.isascii()
+    finally:
+        link.close()
