@@ -1,6 +1,7 @@
 """The dashboard in a real browser (Debian's chromium, driven by Playwright) against the real daemon.
 
-The daemon runs with its simulated printer and the layer-cutting reference engine; a host
+The daemon runs with its built-in simulated printer (printer.port "virtual") and the
+layer-cutting reference engine; a host
 streams a fixture print through the daemon's pty a layer at a time. The test loads the
 dashboard, gives it the token, watches the layer counter advance and the layer canvas fill,
 uploads a mesh through the form, restarts the API and sees the page reconnect by itself,
@@ -30,7 +31,7 @@ CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]
 TOKEN = "e2e-token"
-PRINT = ROOT / "fixtures" / "gcode" / "wedge10_h0.6_prusa_rel.gcode"
+PRINT = ROOT / "fixtures" / "gcode" / "wedge10_h0.2_prusa_rel.gcode"
 MESH = ROOT / "fixtures" / "meshes" / "wedge10.stl"
 
 
@@ -40,17 +41,6 @@ def _need_chromium() -> None:
     if os.environ.get("CI"):
         pytest.fail(f"{CHROMIUM} missing: .ci/run must apt-get install chromium")
     pytest.skip(f"{CHROMIUM} not installed (apt-get install chromium)")
-
-
-def _printer(cfg: dict):
-    """The daemon's built-in simulated printer when it exists, else OctoPrint's Virtual Printer."""
-    try:
-        import sublayer.daemon.simprinter  # noqa: F401
-    except ImportError:
-        from peers.virtual_printer import VirtualPrinterPeer
-        return VirtualPrinterPeer(cfg["printer"]["port"])
-    cfg["printer"]["port"] = "virtual"
-    return None
 
 
 def _layers(path: Path) -> list[list[str]]:
@@ -113,13 +103,13 @@ async def test_dashboard_in_chromium(tmp_path):
     cfg = harness.daemon_config(tmp_path, api={"bind": "127.0.0.1", "port": 0, "token": TOKEN,
                                                "public_reads": False, "max_upload": 8,
                                                "state_dir": str(tmp_path / "state")})
-    peer = _printer(cfg)
+    cfg["printer"].update(port="virtual", virtual_speedup=40)   # the daemon's simulated printer
     streamer = None
     try:
         async with harness.running_daemon(cfg, engine_factory=IdentityEngine) as daemon:
             runner = await start_api(daemon, cfg)
             port = runner.addresses[0][1]
-            streamer = Streamer(cfg["host"]["link"], _layers(PRINT), pause=0.4)
+            streamer = Streamer(cfg["host"]["link"], _layers(PRINT), pause=0.3)
             streamer.start()
             async with async_playwright() as pw:
                 browser = await pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
@@ -173,7 +163,7 @@ async def test_dashboard_in_chromium(tmp_path):
                                              timeout=20_000)
 
                 # cancel: confirmed in a dialog, carried out by the daemon, shown in the log
-                assert streamer.is_alive(), "the print ended before cancel could be pressed"
+                assert streamer.is_alive(), f"the print ended before cancel: {streamer.error!r}, {streamer.sent_layers} layers"
                 page.once("dialog", lambda dialog: asyncio.ensure_future(dialog.accept()))
                 await page.click("#btn-cancel")
                 await page.wait_for_function(
@@ -199,7 +189,5 @@ async def test_dashboard_in_chromium(tmp_path):
         if streamer is not None:
             streamer.stop.set()
             streamer.join(15)
-        if peer is not None:
-            peer.close()
     assert streamer.error is None or isinstance(streamer.error, Exception) and streamer.stop.is_set()
     assert streamer.sent_layers >= first

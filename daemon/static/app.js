@@ -165,6 +165,7 @@ function renderCounters(c) {
 
 function addTiming(l) {
   if (!l || l.n === undefined || l.n === null) return;
+  if (state.timing.size && l.n < Math.max(...state.timing.keys()) - 1) state.timing.clear();  // a new job
   state.timing.set(l.n, { proc: l.processing_time, print: l.print_time });
   while (state.timing.size > TIMING_LAYERS) state.timing.delete(state.timing.keys().next().value);
   const ms = (v) => v === null || v === undefined ? "–" : (1000 * v).toFixed(1) + " ms";
