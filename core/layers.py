@@ -1,9 +1,10 @@
 """Layers from the Z of extruding moves.
 
 Comments are only hints: OctoPrint strips them before a live stream reaches us, so a layer is a
-run of extruding moves at one Z. Travels (Z-hops included) never make a layer. A layer owns the
-lines from just after the previous layer's last extrusion to its own last extrusion, so the
-retraction, Z change and travel into a layer belong to it.
+run of extruding moves at one Z. Travels (Z-hops included) never make a layer. A layer starts
+at its first extruding move and owns every line up to the next layer's first extruding move, so
+the retraction, Z change and travel out of a layer belong to it. That rule needs no look-back,
+which is what a live stream can afford: the daemon cuts at the same lines (core.stream).
 """
 from __future__ import annotations
 
@@ -40,16 +41,21 @@ def split(program: Program, first_layer_height: float | None = None) -> Layers:
     first_ext = ext[new]
     last_ext = ext[np.concatenate([new[1:], [True]])]
     z = ez[new]
-    start = np.concatenate([[0], last_ext[:-1] + 1])
-    stop = np.concatenate([last_ext[:-1] + 1, [n]])
+    start = np.concatenate([[0], first_ext[1:]])
+    stop = np.concatenate([first_ext[1:], [n]])
     counts = np.diff(np.concatenate([np.nonzero(new)[0], [len(ext)]]))
     h = np.empty(len(z))
     h[0] = first_layer_height if first_layer_height else z[0]
     h[1:] = np.diff(z)
     h[h <= Z_EPS] = np.nan
     spiral = _is_spiral(z, counts)
-    del first_ext
+    del last_ext
     return Layers(start.astype(np.int64), stop.astype(np.int64), z, h, counts, spiral)
+
+
+def starts_layer(z_layer: float | None, z: float) -> bool:
+    """An extruding move at z starts a new layer when the current one is at z_layer."""
+    return z_layer is not None and abs(z - z_layer) > Z_EPS
 
 
 def _is_spiral(z: np.ndarray, counts: np.ndarray) -> bool:

@@ -114,13 +114,14 @@ def place_for(program: Program, lay: layers_mod.Layers, mesh, transform: str, pa
     object_xy = np.vstack([program.xyz[objm, :2], program.start_xyz[objm, :2]])
     placed = mesh_mod.place(mesh, mode, object_xy=object_xy, offset=offset)
     # Per-layer extrusion extents of the object, for the fit check.
-    lid = np.searchsorted(lay.stop, np.nonzero(objm)[0], side="right")
-    pts = program.xyz[objm, :2]
+    rows = np.nonzero(objm)[0]
+    lid = np.searchsorted(lay.stop, rows, side="right")
     L = len(lay)
     mn = np.full((L, 2), np.inf)
     mx = np.full((L, 2), -np.inf)
-    np.minimum.at(mn, lid, pts)
-    np.maximum.at(mx, lid, pts)
+    for pts in (program.xyz[rows, :2], program.start_xyz[rows, :2]):
+        np.minimum.at(mn, lid, pts)
+        np.maximum.at(mx, lid, pts)
     has = np.isfinite(mn[:, 0])
     mesh_mod.check_fit(placed, lay.z[has], mn[has], mx[has], tol=1.0 + params.w,
                        name=mesh.name, gcode_name=gcode_name)

@@ -69,6 +69,19 @@ def _engine_factory_for(mesh, transform: str, config: dict) -> Optional[Callable
     return lambda: stream.make_engine(mesh, transform, config)
 
 
+def _load_and_prepare(name: str, data: bytes, transform: str):
+    """Off the loop: parse the mesh, check the transform, build the ray caster once."""
+    from sublayer.core.mesh import load_mesh, parse_transform
+    parse_transform(transform)
+    mesh, warnings = load_mesh(name, data=data)
+    try:
+        from sublayer.core import stream
+        stream.prepare(mesh)
+    except ImportError:
+        pass
+    return mesh, warnings
+
+
 class Daemon:
     def __init__(self, config: dict, mesh_path: Optional[str] = None, transform: str = "auto",
                  printer: Optional[str] = None,
@@ -83,6 +96,7 @@ class Daemon:
         self.cancel_markers = frozenset(bc.get("cancel_markers", []) or [])
         self.mesh_path, self.transform = mesh_path, transform
         self.mesh_name: Optional[str] = None
+        self.mesh = None                 # the loaded core.mesh.Mesh, kept for the engine
         self._engine_factory = engine_factory
         self.job = {"active": False, "paused": False, "aborted": False}
         self.last_layer: Optional[dict] = None
@@ -274,11 +288,11 @@ class Daemon:
     async def set_mesh(self, name: str, data: bytes, transform: str = "auto") -> dict:
         from sublayer.core.mesh import load_mesh   # raises MeshError on a bad mesh
         loop = asyncio.get_running_loop()
-        mesh, warnings = await loop.run_in_executor(None, lambda: load_mesh(name, data=data))
+        mesh, warnings = await loop.run_in_executor(None, lambda: _load_and_prepare(name, data, transform))
         for w in warnings:
             log.warning("mesh %s: %s", name, w)
         factory = self._engine_factory or _engine_factory_for(mesh, transform, self.config)
-        self.mesh_name, self.transform = name, transform
+        self.mesh_name, self.transform, self.mesh = name, transform, mesh
         if self.assembler is not None:
             self.assembler.set_engine_factory(factory)
         else:
@@ -288,7 +302,7 @@ class Daemon:
                 "faces": int(len(getattr(mesh, "faces", []))), "warnings": list(warnings)}
 
     def clear_mesh(self) -> dict:
-        self.mesh_name = None
+        self.mesh_name = self.mesh = None
         self._engine_factory = None
         if self.assembler is not None:
             self.assembler.set_engine_factory(None)

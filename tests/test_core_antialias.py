@@ -81,7 +81,9 @@ def test_output_z_within_bounds(job):
         tz = out.xyz[travel, 2]
         # Travels never go below the layer and never higher than a lift over raised beads.
         assert (tz >= lay.z[k] - 1e-6).all()
-        assert (tz <= lay.z[k] + hi + params.clearance + 1e-6).all()
+        # (The layer's last travel goes to the next layer's height.)
+        z_next = lay.z[k + 1] if k + 1 < len(lay) else lay.z[k]
+        assert (tz <= max(lay.z[k] + hi + params.clearance, z_next) + 1e-6).all()
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])

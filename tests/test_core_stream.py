@@ -1,0 +1,68 @@
+"""The live engine gives what the offline command gives, for the lines the host sends."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sublayer.core import mesh as mesh_mod, pipeline, stream
+from sublayer.core.config import defaults
+
+from gcode_gen import strip_comments
+
+ROOT = Path(__file__).resolve().parent.parent
+G = ROOT / "fixtures" / "gcode"
+M = ROOT / "fixtures" / "meshes"
+CASES = [("wedge10_h0.6_prusa_rel.gcode", "wedge10.stl"), ("wedge10_h0.6_prusa_abs.gcode", "wedge10.stl"),
+         ("wedge10_h0.6_cura_abs.gcode", "wedge10.stl"), ("dome_h0.6_prusa_rel.gcode", "dome.stl"),
+         ("dome_adaptive_slic3r_abs.gcode", "dome.stl"), ("roof_h0.6_prusa_rel.gcode", "roof.stl")]
+
+
+def stream_through(engine: stream.StreamEngine, lines: list[str]) -> list[str]:
+    out: list[str] = []
+    for line in lines:
+        k = engine.feed(line)
+        if k is not None:
+            out += engine.process(k)[0]
+    k = engine.close()
+    if k is not None:
+        out += engine.process(k)[0]
+    return out
+
+
+@pytest.mark.parametrize("gfile,mfile", CASES)
+def test_stream_equals_offline(tmp_path, gfile, mfile):
+    text = strip_comments((G / gfile).read_text())   # what OctoPrint sends
+    src = tmp_path / "in.gcode"
+    src.write_text(text)
+    cfg = defaults()
+    cfg["order"]["enabled"] = False
+    offline = tmp_path / "out.gcode"
+    stats = pipeline.process_file(str(src), str(M / mfile), str(offline), config=cfg, transform="none")
+    assert stats["vertices_displaced"] > 0
+    mesh, _ = mesh_mod.load_mesh(M / mfile)
+    live = stream_through(stream.make_engine(mesh, "none", cfg), [l for l in text.split("\n") if l])
+    assert live == [l for l in offline.read_text().split("\n") if l]
+
+
+def test_auto_registration_finds_a_shifted_mesh(tmp_path):
+    text = strip_comments((G / "dome_h0.6_prusa_rel.gcode").read_text())
+    mesh, _ = mesh_mod.load_mesh(M / "dome.stl")
+    shifted = mesh_mod.Mesh(mesh.vertices - np.array([100.0, 80.0, -3.0]), mesh.faces, "moved.stl", True, [])
+    eng = stream.make_engine(shifted, "auto", defaults())
+    out = stream_through(eng, [l for l in text.split("\n") if l])
+    st = eng.status()
+    assert st["placed"] and np.allclose(st["offset"][:2], [100.0, 80.0], atol=0.1)
+    assert st["processed"] > 0 and out != [l for l in text.split("\n") if l]
+
+
+def test_mismatched_mesh_passes_through():
+    text = strip_comments((G / "dome_h0.6_prusa_rel.gcode").read_text())
+    lines = [l for l in text.split("\n") if l]
+    mesh, _ = mesh_mod.load_mesh(M / "dome.stl")
+    big = mesh_mod.Mesh(mesh.vertices * 2.5, mesh.faces, "big.stl", True, [])
+    eng = stream.make_engine(big, "auto", defaults())
+    out = stream_through(eng, lines)
+    assert out == lines
+    assert "does not match" in eng.status()["placement_error"]
