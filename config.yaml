@@ -33,6 +33,21 @@ evaluate:
   samples: 20000        # count, points sampled on the mesh surface (area-uniform, seeded)
   seed: 1               # integer, sampling seed
   max_error: 0.3        # mm, top of the error maps' colour scale
+  grid: 0.05            # mm, cell size of the printed-surface height field
+  reach: 1.0            # mm, farthest distance searched along a sample's normal; further counts as this
+  limits:               # printer limits for the print-time estimate; the file's own M201/M203/M204/M205 win
+    feedrate_xy: 200    # mm/s, maximum X and Y feed rate (M203 X Y)
+    feedrate_z: 12      # mm/s, maximum Z feed rate (M203 Z)
+    feedrate_e: 60      # mm/s, maximum E feed rate (M203 E)
+    accel_xy: 1000      # mm/s^2, maximum X and Y acceleration (M201 X Y)
+    accel_z: 200        # mm/s^2, maximum Z acceleration (M201 Z)
+    accel_e: 5000       # mm/s^2, maximum E acceleration (M201 E)
+    accel_print: 1000   # mm/s^2, acceleration of extruding moves (M204 P)
+    accel_travel: 1500  # mm/s^2, acceleration of travel moves (M204 T)
+    accel_retract: 1500 # mm/s^2, acceleration of E-only moves (M204 R)
+    jerk_xy: 8          # mm/s, X and Y jerk (M205 X Y)
+    jerk_z: 0.4         # mm/s, Z jerk (M205 Z)
+    jerk_e: 5           # mm/s, E jerk (M205 E)
 
 printer:
   port: /dev/ttyACM0    # path of the printer's serial port, or "virtual" for the built-in simulated printer
