@@ -9,16 +9,21 @@ keeps the printer consistent with what the source expects, with the fewest extra
   on the file's count just before the next source line that uses E, and at the end of the layer.
 - F: a rewritten path changes the sticky feed rate; it is restored before a source move that
   relies on it.
+- XY: a reordered path ("path", p, True) is reached by the writer's own travel, retracted the
+  way the file retracts (core.travel) and lifted over raised beads printed before it; a source
+  extrusion that does not start where the printer is gets such a travel too.
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
 
 from .antialias import Params, PathSet
-from .gcode import MOVE, SETPOS, Program, fmt, move_lines
+from . import travel as travel_mod
+from .gcode import ARC, MOVE, SETPOS, Program, fmt, move_lines
 from .spatial import PointGrid, sample_segments
 
 
@@ -38,9 +43,13 @@ class Plan:
     Items are ("src", a, b) for source lines [a, b) copied verbatim (with the fix-ups above), and
     ("path", p, travel) for path p of the PathSet, printed from its start; `travel` says the
     writer must first move there itself (a reordered path) rather than follow the source's travel.
+    `paths` is the PathSet the path items index (the ordering's subpaths); None: the layer's own.
+    Source lines left out of every item (reordered paths) are skipped, and the writer realigns
+    the printer with the source after them (E count, feed, Z, and a travel where XY differs).
     """
 
     items: list
+    paths: PathSet | None = None
 
 
 def in_place_plan(ps: PathSet, a: int, b: int) -> Plan:
@@ -60,55 +69,118 @@ def in_place_plan(ps: PathSet, a: int, b: int) -> Plan:
 
 def lift_heights(ps: PathSet, starts: np.ndarray, ends: np.ndarray, params: Params) -> np.ndarray:
     """For travels starts[i] -> ends[i] (XY), the lowest safe nozzle Z over the layer's raised
-    beads (-inf where none is within reach of the nozzle's flat face)."""
-    xy, top = ps.raised_points()
-    out = np.full(len(starts), -np.inf)
-    if len(xy) == 0 or len(starts) == 0:
-        return out
-    reach = params.tau / 2 + params.w / 2
-    grid = PointGrid(xy, top, reach)
-    pts, seg = sample_segments(starts, ends, params.w / 2)
-    need = grid.max_within(pts, reach)
-    np.maximum.at(out, seg, need)
-    return out + params.clearance
+    beads, cone included (-inf where none is within reach)."""
+    beads = travel_mod.Beads.from_paths(ps.xyz, ps.off, ps.delta, np.zeros(len(ps), np.int64), params)
+    return beads.need(starts, ends, 1)
+
+
+_XY_BOTH = re.compile(r"X.*Y|Y.*X")
 
 
 def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, params: Params,
                 state: PrinterState, finish: bool = True) -> tuple[list[str], PrinterState]:
     """Text for lines [a, b) of `program` printed as `plan` says. Returns the lines and the
     printer state after them."""
+    if not ps.touched.any() and state.z is None and state.e is None and state.f is None:
+        return list(program.lines[a:b]), PrinterState()   # nothing to rewrite or resync
     out: list[str] = []
     st = PrinterState(state.z, state.e, state.f)
     lines = program.lines
     crlf = program.crlf
     layer_z = ps.z
+    pset = plan.paths if plan.paths is not None else ps
+
+    # Raised beads, each tagged with the plan position of its path: a travel clears only what
+    # is printed before it.
+    pos_of_path = np.full(len(pset), len(plan.items) + 1, np.int64)
+    for k, it in enumerate(plan.items):
+        if it[0] == "path":
+            pos_of_path[it[1]] = min(pos_of_path[it[1]], k)
+    beads = travel_mod.Beads.from_paths(pset.xyz, pset.off, pset.delta, pos_of_path, params)
 
     # Lift heights for every source travel of the layer, in one vectorised query.
     travel_need: dict[int, float] = {}
-    if ps.touched.any():
-        src_idx = [np.arange(it[1], it[2]) for it in plan.items if it[0] == "src"]
+    if beads.grid is not None:
+        src_idx = [(np.arange(it[1], it[2]), k) for k, it in enumerate(plan.items) if it[0] == "src"]
         if src_idx:
-            cand = np.concatenate(src_idx)
+            cand = np.concatenate([x for x, _ in src_idx])
+            pos = np.concatenate([np.full(len(x), k) for x, k in src_idx])
             sx = program.start_xyz[cand]
             ex = program.xyz[cand]
             moved = np.linalg.norm(ex[:, :2] - sx[:, :2], axis=1) > 1e-9
-            tr = cand[(program.kind[cand] == MOVE) & (program.de[cand] <= 1e-9) & moved]
+            sel = (program.kind[cand] == MOVE) & (program.de[cand] <= 1e-9) & moved
+            tr = cand[sel]
             if len(tr):
-                need = lift_heights(ps, program.start_xyz[tr, :2], program.xyz[tr, :2], params)
+                need = beads.need(program.start_xyz[tr, :2], program.xyz[tr, :2], pos[sel])
                 travel_need = {int(i): float(v) for i, v in zip(tr, need) if np.isfinite(v)}
 
     def emit(text: str) -> None:
         out.append(text + "\r" if crlf else text)
+
+    def src_z(i: int) -> float:
+        return float(program.xyz[i, 2]) if i >= 0 else program.start.z
+
+    def src_e(i: int) -> float:
+        return float(program.e_file[i]) if i >= 0 else program.start.e
+
+    def src_f(i: int) -> float:
+        return float(program.f[i]) if i >= 0 else program.start.f
+
+    def src_xy(i: int) -> tuple[float, float]:
+        return (float(program.xyz[i, 0]), float(program.xyz[i, 1])) if i >= 0 else (program.start.x, program.start.y)
+
+    def rel_at(i: int) -> bool:
+        return bool(program.rel_e[i]) if i >= 0 else program.start.rel_e
+
+    # The printer follows the source's state after line `cursor`, except where st (and xy)
+    # say otherwise.
+    cur = {"line": a - 1, "xy": None}
+
+    def printer() -> tuple[float, float, float, tuple]:
+        c = cur["line"]
+        return (src_z(c) if st.z is None else st.z, src_e(c) if st.e is None else st.e,
+                src_f(c) if st.f is None else st.f, src_xy(c) if cur["xy"] is None else cur["xy"])
+
+    def settle(j: int, z: float, e: float, f: float, xy: tuple) -> None:
+        """Express the printer's state relative to the source after line j."""
+        cur["line"] = j
+        st.z = None if abs(z - src_z(j)) < 5e-4 else z
+        st.e = None if rel_at(j) or abs(e - src_e(j)) < 5e-6 else e
+        st.f = None if abs(f - src_f(j)) < 0.05 else f
+        sxy = src_xy(j)
+        cur["xy"] = None if abs(xy[0] - sxy[0]) < 5e-4 and abs(xy[1] - sxy[1]) < 5e-4 else xy
+
+    def realign(t: int) -> None:
+        """Lines (cursor, t) were left out: the printer did not follow them."""
+        if t != cur["line"] + 1:
+            settle(t - 1, *printer())
+
+    def go_to(xyz_to: tuple, pos: int) -> None:
+        """The writer's own travel from where the printer is to xyz_to."""
+        z, e, f, xy = printer()
+        need = beads.need(np.array([xy]), np.array([xyz_to[:2]]), pos)[0]
+        text, f_after = travel_mod.travel_lines((xy[0], xy[1], z), xyz_to, need, rel_at(cur["line"]),
+                                                e, travel_mod.infer(program), f)
+        for t in text:
+            emit(t)
+        settle(cur["line"], xyz_to[2], e, f_after, (xyz_to[0], xyz_to[1]))
 
     def restore_e(src_e_before: float) -> None:
         if st.e is not None and abs(st.e - src_e_before) > 5e-6:
             emit(f"G92 E{fmt(src_e_before, 5)}")
         st.e = None
 
-    for item in plan.items:
+    for pos, item in enumerate(plan.items):
         if item[0] == "src":
+            realign(item[1])
             for i in range(item[1], item[2]):
                 k = program.kind[i]
+                moved = bool(np.linalg.norm(program.xyz[i, :2] - program.start_xyz[i, :2]) > 1e-9)
+                if (k == MOVE or k == ARC) and cur["xy"] is not None:
+                    # The printer is off the source's track (a path was moved away): get back
+                    # before anything that moves relative to where the source thinks it is.
+                    if k == ARC or (moved and (program.de[i] > 1e-9 or not _XY_BOTH.search(_code_upper(lines[i])))):
+                        go_to(tuple(program.start_xyz[i]), pos)
                 if k == MOVE:
                     z_before = program.start_xyz[i, 2]
                     z_after = program.xyz[i, 2]
@@ -124,8 +196,8 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
                             target = max(target, need)
                         if st.z is not None:
                             target = max(target, z_before)
-                        cur = z_before if st.z is None else st.z
-                        if target > cur + 5e-4:
+                        cz = z_before if st.z is None else st.z
+                        if target > cz + 5e-4:
                             emit(f"G1 Z{fmt(target, 3)}")
                             st.z = target
                         if program.has_z[i]:
@@ -136,6 +208,7 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
                                 emit(f"G1 Z{fmt(z_after, 3)}")
                                 st.z = None
                                 _track_f(program, i, st)
+                                cur["line"], cur["xy"] = i, None
                                 continue
                             st.z = None
                         elif st.z is not None and abs(st.z - z_after) < 5e-4:
@@ -145,46 +218,52 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
                     if st.f is not None and "F" not in _code_upper(lines[i]):
                         emit(f"G1 F{fmt(program.f[i], 1)}")
                     st.f = None
+                    if moved:
+                        cur["xy"] = None
+                elif k == ARC:
+                    cur["xy"] = None
                 elif k == SETPOS:
                     if program.has_e[i]:
                         st.e = None
                     if program.has_z[i]:
                         st.z = None
+                    cur["xy"] = None
                 elif program.has_e[i] and not program.rel_e[i]:
                     restore_e(program.e_file[i - 1] if i > 0 else program.start.e)
                 out.append(lines[i])
+                cur["line"] = i
         else:
-            _, p, travel = item
-            sl = ps.path(p)
-            xyz = ps.xyz[sl]
-            line0 = int(ps.line_start[p])
-            lineN = int(ps.line_stop[p]) - 1
-            z_src = program.start_xyz[line0, 2]
-            cur_z = z_src if st.z is None else st.z
-            if abs(xyz[0, 2] - cur_z) > 5e-4:
+            _, p, reordered = item
+            sl = pset.path(p)
+            xyz = pset.xyz[sl]
+            if len(xyz) == 0:
+                continue
+            line0 = int(pset.line_start[p])
+            lineN = int(pset.line_stop[p]) - 1
+            if not reordered:
+                realign(line0)
+            z0, e0, f0, xy0 = printer()
+            if abs(xy0[0] - xyz[0, 0]) > 5e-4 or abs(xy0[1] - xyz[0, 1]) > 5e-4:
+                go_to(tuple(xyz[0]), pos)
+                z0, e0, f0, xy0 = printer()
+            elif abs(xyz[0, 2] - z0) > 5e-4:
                 emit(f"G1 Z{fmt(xyz[0, 2], 3)}")
-            cur_f = program.f[line0 - 1] if line0 > 0 else program.start.f
-            if st.f is not None:
-                cur_f = st.f
-            rel = bool(program.rel_e[line0])
-            if rel:
-                e_words = ps.e[sl][1:]
-            else:
-                e0 = program.e_file[line0] - program.de[line0] if st.e is None else st.e
-                e_words = e0 + np.cumsum(ps.e[sl][1:])
+            rel = rel_at(cur["line"])
+            e_words = pset.e[sl][1:] if rel else e0 + np.cumsum(pset.e[sl][1:])
             prev = (xyz[0, 0], xyz[0, 1], xyz[0, 2])
-            for text in move_lines(xyz[1:], e_words, ps.f[sl][1:], prev, cur_f):
+            for text in move_lines(xyz[1:], e_words, pset.f[sl][1:], prev, f0):
                 emit(text)
-            end_z = xyz[-1, 2]
-            st.z = None if abs(end_z - program.xyz[lineN, 2]) < 5e-4 else float(end_z)
-            if not rel:
-                st.e = float(e_words[-1]) if len(e_words) else st.e
-                if st.e is not None and abs(st.e - program.e_file[lineN]) < 5e-6:
-                    st.e = None
-            last_f = float(ps.f[sl][-1])
-            st.f = None if abs(last_f - program.f[lineN]) < 0.05 else last_f
+            e_end = e0 if rel or not len(e_words) else float(e_words[-1])
+            f_end = float(pset.f[sl][-1]) if len(xyz) > 1 else f0
+            settle(cur["line"] if reordered else lineN, float(xyz[-1, 2]), e_end, f_end,
+                   (float(xyz[-1, 0]), float(xyz[-1, 1])))
 
     if finish:
+        realign(b)
+        if cur["xy"] is not None and b > a and not _next_is_full_travel(program, b):
+            # Never leave the printer off the source's track for a next line that moves from
+            # where the source left it.
+            go_to(tuple(program.xyz[b - 1]), len(plan.items))
         # Leave the printer where the source expects it, upward only: never push a nozzle that
         # sits on a raised bead end down into it.
         if st.z is not None and st.z < layer_z - 5e-4:
@@ -199,12 +278,23 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
     return out, st
 
 
+def _next_is_full_travel(program: Program, b: int) -> bool:
+    """The first move after line b is a travel naming both X and Y (it fixes XY by itself)."""
+    for i in range(b, min(len(program), b + 200)):
+        k = program.kind[i]
+        if k == MOVE or k == ARC:
+            moved = np.linalg.norm(program.xyz[i, :2] - program.start_xyz[i, :2]) > 1e-9
+            if not moved:
+                continue
+            return k == MOVE and program.de[i] <= 1e-9 and bool(_XY_BOTH.search(_code_upper(program.lines[i])))
+    return False
+
+
 def _code_upper(line: str) -> str:
     return line.split(";", 1)[0].upper()
 
 
 def _without_z(line: str) -> str:
-    import re
     code, sep, comment = line.partition(";")
     return re.sub(r"\s*[Zz]\s*[-+]?(?:\d+\.?\d*|\.\d+)", "", code).rstrip() + (" ;" + comment if sep else "")
 

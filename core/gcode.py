@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -72,7 +73,7 @@ class Program:
     def __len__(self) -> int:
         return len(self.lines)
 
-    @property
+    @cached_property
     def start_xyz(self) -> np.ndarray:
         """(n,3) position before each line."""
         prev = np.empty_like(self.xyz)
@@ -81,7 +82,7 @@ class Program:
             prev[1:] = self.xyz[:-1]
         return prev
 
-    @property
+    @cached_property
     def extruding(self) -> np.ndarray:
         """Moves that lay down material while moving in XY: the ones that make a layer."""
         d = self.xyz[:, :2] - self.start_xyz[:, :2]

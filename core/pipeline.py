@@ -91,10 +91,18 @@ class Engine:
         lines, state = emit.write_layer(program, a, b, ps, plan, self.params, state)
         t3 = time.perf_counter()
         stats.update(t_antialias=t1 - t0, t_order=t2 - t1, t_write=t3 - t2,
-                     lines_in=b - a, lines_out=len(lines))
+                     lines_in=b - a, lines_out=len(lines), e_change=_e_change(program, ps))
         xy, top = ps.raised_points()
         below_next = PointGrid(xy, top - z, self.params.w / 2) if len(xy) else None
         return LayerResult(lines, stats, ps), state, below_next
+
+
+def _e_change(program: Program, ps: PathSet) -> float:
+    """Extrusion added (or removed) by the rewritten paths of a layer, mm of filament."""
+    total = 0.0
+    for p in np.nonzero(ps.touched)[0]:
+        total += float(ps.e[ps.path(int(p))].sum() - program.de[ps.line_start[p]:ps.line_stop[p]].sum())
+    return total
 
 
 def make_engine(mesh_vertices: np.ndarray, mesh_faces: np.ndarray, params: Params, config: dict,
@@ -140,10 +148,12 @@ def process_program(program: Program, engine: Engine | None, reorder: bool = Tru
             stats["warnings"].append(f"{program.name}: spiral vase (continuous Z): passed through unmodified")
         out = list(program.lines)
         stats.update(_summary(program, out, [], time.perf_counter() - t0))
+        stats["e_out"] = stats["e_in"]
         return out, stats
     state = emit.PrinterState()
     below = None
     per_layer = []
+    e_change = 0.0
     for k in range(len(lay)):
         a, b = int(lay.start[k]), int(lay.stop[k])
         if k == 0 or not np.isfinite(lay.h[k]) or program.unsafe[a:b].any():
@@ -154,9 +164,11 @@ def process_program(program: Program, engine: Engine | None, reorder: bool = Tru
                                              below, reorder)
             out.extend(res.lines)
             per_layer.append(res.stats)
+            e_change += res.stats.get("e_change", 0.0)
         if progress is not None:
             progress((k + 1) / len(lay))
     stats.update(_summary(program, out, per_layer, time.perf_counter() - t0))
+    stats["e_out"] = stats["e_in"] + e_change
     return out, stats
 
 
@@ -247,6 +259,4 @@ def process_file(gcode_path: str, mesh_path: str, out_path: str, config: dict | 
     stats["backend"] = engine.caster.backend
     stats["nozzle_width"] = params.w
     stats["transform"] = {"mode": placed.mode, "offset": [float(v) for v in placed.offset]}
-    out_prog = parse(out, name=os.path.basename(out_path))
-    stats["e_out"] = float(out_prog.de[out_prog.de > 0].sum())
     return stats
