@@ -13,7 +13,7 @@ import sys
 
 from sublayer.core.errors import SublayerError
 
-COMMANDS = ("process", "check", "evaluate", "serve")
+COMMANDS = ("process", "check", "evaluate", "serve", "send")
 
 
 def build_parser() -> argparse.ArgumentParser:
