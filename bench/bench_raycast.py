@@ -5,7 +5,7 @@ resampled to <= 0.8 mm, the nozzle width) plus a grid inside the slice, both rou
 0.001 mm as G-code is, queried at the layer's
 top z with a window of +-0.3 mm, one call per layer. Each (mesh, backend) runs in its own
 subprocess pinned to one core (sched_setaffinity to CPU 0, OMP/TBB threads 1), so peak RSS
-belongs to that backend alone.
+(VmHWM) belongs to that backend alone. CPU time is the figure to compare on a shared machine.
 
     .venv/bin/python bench/bench_raycast.py            # both meshes, both backends
     .venv/bin/python bench/bench_raycast.py --quick    # kitten only
@@ -16,7 +16,6 @@ import argparse
 import json
 import os
 import platform
-import resource
 import subprocess
 import sys
 import time
@@ -87,22 +86,58 @@ def layers(vertices: np.ndarray, faces: np.ndarray, grid: float) -> list[tuple[n
     return out
 
 
+def prepare(name: str, path: str) -> None:
+    """Mesh and per-layer queries to a file, so that workers measure only the caster."""
+    v, f = load(name)
+    queries = layers(v, f, GRID[name])
+    np.savez(path, v=v, f=f, n=[len(z) for _, z in queries], xy=np.concatenate([q[0] for q in queries]),
+             z=np.concatenate([q[1] for q in queries]))
+
+
+def vm_hwm_mb() -> float:
+    """Peak resident memory of this process (VmHWM; ru_maxrss would carry the parent's peak over exec)."""
+    for line in open("/proc/self/status"):
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def agreement(name: str, jitter: float) -> tuple[int, int]:
+    """Hit-mask mismatches and |dz| disagreements > 1e-6 mm with queries moved by ~jitter mm."""
+    from sublayer.core.raycast import Caster
+
+    data = np.load(f"/tmp/bench_raycast_{name}_queries.npz")
+    xy = data["xy"] + np.random.default_rng(0).uniform(-jitter, jitter, data["xy"].shape)
+    cut = np.cumsum(data["n"])[:-1]
+    res = []
+    for backend in ("numpy", "embree"):
+        c = Caster(data["v"], data["f"], backend=backend)
+        res.append(np.concatenate([c.nearest(p, z, -WINDOW, WINDOW)[0]
+                                   for p, z in zip(np.split(xy, cut), np.split(data["z"], cut))]))
+    a, b = res
+    both = np.isfinite(a) & np.isfinite(b)
+    return int((np.isfinite(a) != np.isfinite(b)).sum()), int((np.abs(a[both] - b[both]) > 1e-6).sum())
+
+
 def worker(name: str, backend: str, outfile: str) -> None:
     os.sched_setaffinity(0, {0})
     from sublayer.core.raycast import Caster
 
-    v, f = load(name)
-    queries = layers(v, f, GRID[name])
-    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    t0 = time.perf_counter()
+    data = np.load(outfile.replace(f"_{backend}.npz", "_queries.npz"))
+    v, f = data["v"], data["f"]
+    cut = np.cumsum(data["n"])[:-1]
+    queries = list(zip(np.split(data["xy"], cut), np.split(data["z"], cut)))
+    rss0 = vm_hwm_mb()
+    t0, c0 = time.perf_counter(), time.process_time()
     caster = Caster(v, f, backend=backend)
-    build = time.perf_counter() - t0
-    best = np.inf
+    build, build_cpu = time.perf_counter() - t0, time.process_time() - c0
+    rss1 = vm_hwm_mb()
+    best = best_cpu = np.inf
     for _ in range(REPEATS):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = [caster.nearest(xy, z, -WINDOW, WINDOW) for xy, z in queries]
-        best = min(best, time.perf_counter() - t0)
-    rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        best, best_cpu = min(best, time.perf_counter() - t0), min(best_cpu, time.process_time() - c0)
+    rss2 = vm_hwm_mb()
     # python-heap peak (numpy arrays included; Embree's own C++ heap is not traced)
     tracemalloc.start()
     Caster(v, f, backend=backend)
@@ -118,8 +153,9 @@ def worker(name: str, backend: str, outfile: str) -> None:
     np.savez(outfile, dz=dz, nz=nz)
     print(json.dumps({
         "mesh": name, "backend": caster.backend, "faces": len(f), "layers": len(queries),
-        "points": npts, "build_s": build, "query_s": best, "hits": int(np.isfinite(dz).sum()),
-        "top": int((nz > 0).sum()), "rss_growth_mb": (rss1 - rss0) / 1024,
+        "points": npts, "build_s": build, "query_s": best, "build_cpu_s": build_cpu, "query_cpu_s": best_cpu, "hits": int(np.isfinite(dz).sum()),
+        "top": int((nz > 0).sum()), "rss_build_mb": rss1 - rss0,
+        "rss_query_mb": rss2 - rss1,
         "trace_build_mb": build_peak / 2**20, "trace_query_mb": query_peak / 2**20,
         "index_mb": getattr(caster._impl, "nbytes", 0) / 2**20,
     }))
@@ -141,6 +177,7 @@ def main() -> None:
     rows = []
     for name in (["kitten"] if args.quick else ["kitten", "benchy"]):
         got = {}
+        prepare(name, f"/tmp/bench_raycast_{name}_queries.npz")
         for backend in ("numpy", "embree"):
             out = f"/tmp/bench_raycast_{name}_{backend}.npz"
             r = subprocess.run([sys.executable, __file__, "--worker", name, backend, out], env=env,
@@ -150,24 +187,30 @@ def main() -> None:
         both = np.isfinite(ra["dz"]) & np.isfinite(rb["dz"])
         diff = float(np.abs(ra["dz"][both] - rb["dz"][both]).max()) if both.any() else 0.0
         mism = int((np.isfinite(ra["dz"]) != np.isfinite(rb["dz"])).sum())
-        rows.append((name, a, b, diff, mism))
+        far = int((np.abs(ra["dz"][both] - rb["dz"][both]) > 1e-6).sum())
+        rows.append((name, a, b, diff, mism, far, agreement(name, 1e-5)))
     print()
     print("| mesh | faces | layers | points | figure | numpy | embree | numpy/embree |")
     print("|---|---:|---:|---:|---|---:|---:|---:|")
-    for name, a, b, diff, mism in rows:
+    for name, a, b, diff, mism, far, jittered in rows:
         head = f"| {name} | {a['faces']:,} | {a['layers']} | {a['points']:,} |"
-        for key, label, fmt in (("build_s", "build (s)", "{:.3f}"), ("query_s", "query, all layers (s)", "{:.3f}"),
-                                ("rss_growth_mb", "peak RSS growth (MB)", "{:.1f}"),
+        for key, label, fmt in (("build_s", "build, wall (s)", "{:.3f}"), ("build_cpu_s", "build, CPU (s)", "{:.3f}"),
+                                ("query_s", "query all layers, wall (s)", "{:.3f}"),
+                                ("query_cpu_s", "query all layers, CPU (s)", "{:.3f}"),
+                                ("rss_build_mb", "peak RSS growth, build (MB)", "{:.1f}"),
+                                ("rss_query_mb", "peak RSS growth, queries (MB)", "{:.1f}"),
                                 ("trace_build_mb", "traced peak, build (MB)", "{:.1f}"),
                                 ("trace_query_mb", "traced peak, queries (MB)", "{:.1f}")):
             ratio = a[key] / b[key] if b[key] else float("nan")
             print(f"{head} {label} | {fmt.format(a[key])} | {fmt.format(b[key])} | {ratio:.2f} |")
             head = "| | | | |"
-        us = 1e6 * a["query_s"] / a["points"], 1e6 * b["query_s"] / b["points"]
-        print(f"{head} us/point | {us[0]:.2f} | {us[1]:.2f} | {us[0] / us[1]:.2f} |")
+        us = 1e6 * a["query_cpu_s"] / a["points"], 1e6 * b["query_cpu_s"] / b["points"]
+        print(f"{head} CPU us/point | {us[0]:.2f} | {us[1]:.2f} | {us[0] / us[1]:.2f} |")
         print(f"{head} hits (top-facing) | {a['hits']:,} ({a['top']:,}) | {b['hits']:,} ({b['top']:,}) | |")
-        print(f"# {name}: hit-mask mismatches {mism}, max |dz difference| {diff:.2e} mm, "
-              f"numpy index {a['index_mb']:.1f} MB")
+        print(f"# {name}: hit-mask mismatches {mism} of {a['points']:,}; both hit: max |dz difference| "
+              f"{diff:.2e} mm, {far} points differ by > 1e-6 mm; numpy index {a['index_mb']:.1f} MB")
+        print(f"# {name}: same queries moved by up to 1e-5 mm (off float32 vertex coordinates): "
+              f"mismatches {jittered[0]}, dz differing by > 1e-6 mm {jittered[1]}")
 
 
 if __name__ == "__main__":

@@ -43,7 +43,6 @@ class TriangleTable:
         self.row_of_face = np.full(len(tri), -1, dtype=np.int64)  # -1: vertical, never hit
         self.row_of_face[keep] = np.arange(len(self.face_ids))
         self.nz = nz[keep]
-        self.slope = np.abs(normal[keep, :2]).sum(axis=1) / np.abs(normal[keep, 2])  # |zx|+|zy|
         tri = tri[keep]
         orient = np.sign(normal[keep, 2])  # +1: counter-clockwise seen from above
         rows = []
@@ -57,8 +56,6 @@ class TriangleTable:
             rows += [-d[:, 1] * sign, d[:, 0] * sign, (d[:, 1] * o[:, 0] - d[:, 0] * o[:, 1]) * sign]
         self.edges = np.ascontiguousarray(np.stack(rows))  # (9, T)
         self.z = np.ascontiguousarray(tri[:, :, 2].T)  # (3, T)
-        self.lo = tri.min(axis=1)  # (T, 3) bounding boxes
-        self.hi = tri.max(axis=1)
 
     def __len__(self) -> int:
         return len(self.nz)
@@ -67,7 +64,7 @@ class TriangleTable:
         """Renumber the triangles: row i becomes old row order[i]."""
         self.edges = np.ascontiguousarray(self.edges[:, order])
         self.z = np.ascontiguousarray(self.z[:, order])
-        self.nz, self.slope, self.lo, self.hi = (a[order] for a in (self.nz, self.slope, self.lo, self.hi))
+        self.nz = self.nz[order]
         self.face_ids = self.face_ids[order]
         self.row_of_face[self.face_ids] = np.arange(len(order))
 
@@ -109,7 +106,8 @@ class NumpyCaster:
                  slab: float = SLAB, max_entries: int = MAX_ENTRIES) -> None:
         """cell: XY cell size (mm), None picks it from the mesh; slab: z slab height (mm)."""
         self.table = table = TriangleTable(vertices, faces)
-        lo, hi = (table.lo, table.hi) if len(table) else (np.zeros((1, 3)), np.zeros((1, 3)))
+        tri = vertices[faces[table.face_ids]] if len(table) else np.zeros((1, 3, 3))
+        lo, hi = tri.min(axis=1), tri.max(axis=1)
         self.origin = lo.min(axis=0)
         self.extent = np.maximum(hi.max(axis=0) - self.origin, 1e-9)
         if cell is None:
@@ -119,31 +117,42 @@ class NumpyCaster:
         self.slab = float(slab)
         # rounding of the barycentric height may leave a hit a hair outside its triangle's z range
         self._zpad = 1e-9 * float(self.extent.max()) + 1e-12
-        # number triangles along the grid so that one cell's candidates sit close in memory:
-        # the candidate gather is bound by cache misses, not arithmetic
-        key = np.floor(((lo + hi) / 2 - self.origin) / [self.cell, self.cell, self.slab])
         if len(table):
-            table.reorder(np.lexsort((key[:, 2], key[:, 1], key[:, 0])))
+            # number triangles along the grid so that one cell's candidates sit close in memory:
+            # the candidate gather is bound by cache misses, not arithmetic
+            key = np.floor(((lo + hi) / 2 - self.origin) / [self.cell, self.cell, self.slab])
+            order = np.lexsort((key[:, 2], key[:, 1], key[:, 0]))
+            table.reorder(order)
+            tri, lo, hi = tri[order], lo[order], hi[order]
+        normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        del tri
+        # |dz/dx| + |dz/dy| of each plane (non-vertical, so finite): bounds z across one cell
+        slope = np.abs(normal[:, :2]).sum(axis=1) / np.maximum(np.abs(normal[:, 2]), 1e-300)
+        del normal
+        bounds = (lo, hi, slope) if len(table) else (lo[:0], hi[:0], slope[:0])
         while True:
             self.shape = np.floor(self.extent / [self.cell, self.cell, self.slab]).astype(np.int64) + 1
-            tri, cell_id = self._entries()
-            if len(tri) <= max_entries:
+            entries = list(self._entries(*bounds))
+            if len(entries[0]) <= max_entries:
                 break
             self.cell *= 1.25
-        self._index(tri, cell_id)
+        del bounds, lo, hi, slope
+        self._index(entries)
 
-    def _entries(self, chunk: int = 1 << 20) -> tuple[np.ndarray, np.ndarray]:
+    def _entries(self, lo: np.ndarray, hi: np.ndarray, slope: np.ndarray, chunk: int = 1 << 16
+                 ) -> tuple[np.ndarray, np.ndarray]:
         """(triangle, cell id) pairs: the cells each triangle really overlaps, not just its bbox."""
         t = self.table
         _, ny, ns = (int(v) for v in self.shape)
-        i0 = np.floor((t.lo[:, :2] - self.origin[:2]) / self.cell).astype(np.int64)
-        i1 = np.floor((t.hi[:, :2] - self.origin[:2]) / self.cell).astype(np.int64)
+        i0 = np.floor((lo[:, :2] - self.origin[:2]) / self.cell).astype(np.int64)
+        i1 = np.floor((hi[:, :2] - self.origin[:2]) / self.cell).astype(np.int64)
         span = i1 - i0 + 1
         count = span[:, 0] * span[:, 1]
         half = 0.5 * self.cell * (1 + 1e-6)
-        bounds = np.searchsorted(np.cumsum(count), np.arange(chunk, int(count.sum()) + chunk, chunk))
-        out_t, out_c = [np.empty(0, dtype=np.int64)], [np.empty(0, dtype=np.int64)]
-        for a, b in zip(np.r_[0, bounds[:-1]], bounds + 1):  # chunks of ~1M entries bound memory
+        ends = np.unique(np.searchsorted(np.cumsum(count), np.arange(0, int(count.sum()), chunk), "right"))
+        ends = np.r_[ends[ends > 0], len(count)]
+        out_t, out_c = [np.empty(0, dtype=np.int32)], [np.empty(0, dtype=np.int64)]
+        for a, b in zip(np.r_[0, ends[:-1]], ends):  # chunks of ~chunk candidate cells bound memory
             own, rank = _expand(count[a:b])
             tri = own + a
             ix = i0[tri, 0] + rank // span[tri, 1]
@@ -157,45 +166,54 @@ class NumpyCaster:
                 keep &= e[k] + (np.abs(t.edges[3 * k, tri]) + np.abs(t.edges[3 * k + 1, tri])) * half >= 0
             tri, ix, iy = tri[keep], ix[keep], iy[keep]
             zc = t.height(tri, [v[keep] for v in e])  # plane height at the cell centre
-            reach = t.slope[tri] * half
+            reach = slope[tri] * half
             # fmax/fmin: a nan height (degenerate sliver) falls back to the triangle's z range
-            z0 = np.fmax(t.lo[tri, 2], zc - reach) - self._zpad
-            z1 = np.fmin(t.hi[tri, 2], zc + reach) + self._zpad
+            z0 = np.fmax(lo[tri, 2], zc - reach) - self._zpad
+            z1 = np.fmin(hi[tri, 2], zc + reach) + self._zpad
             s0 = np.clip(np.floor((z0 - self.origin[2]) / self.slab), 0, ns - 1).astype(np.int64)
             s1 = np.clip(np.floor((z1 - self.origin[2]) / self.slab), 0, ns - 1).astype(np.int64)
             own, rank = _expand(s1 - s0 + 1)
-            out_t.append(tri[own])
+            out_t.append(tri[own].astype(np.int32))
             out_c.append((ix[own] * ny + iy[own]) * ns + s0[own] + rank)
         return np.concatenate(out_t), np.concatenate(out_c)
 
-    def _index(self, tri: np.ndarray, cell_id: np.ndarray) -> None:
-        """CSR over columns, dense over each column's own slab range [smin, smax]."""
+    def _index(self, entries: list[np.ndarray]) -> None:
+        """CSR over columns, dense over each column's own slab range [smin, smax].
+
+        entries = [triangle ids, cell ids]; the list is emptied so that its arrays can be freed."""
         nx, ny, ns = (int(v) for v in self.shape)
+        tri, cell_id = entries
+        entries.clear()
         order = np.argsort(cell_id)
-        self.tri_ids = tri[order].astype(np.int32)
+        self.tri_ids = tri[order]
         cell_id = cell_id[order]
-        col, slab = np.divmod(cell_id, ns)
+        del order, tri
+        col = cell_id // ns
+        head = np.flatnonzero(np.r_[True, col[1:] != col[:-1]]) if len(col) else np.zeros(0, np.int64)
+        tail = np.r_[head[1:] - 1, len(col) - 1].astype(np.int64) if len(col) else head
+        used = col[head]
+        del col
         ncol = nx * ny
-        has = np.zeros(ncol, dtype=bool)
-        has[col] = True
         self.smin = np.zeros(ncol, dtype=np.int32)
-        self.smax = np.full(ncol, -1, dtype=np.int32)
-        first = np.r_[True, col[1:] != col[:-1]] if len(col) else np.zeros(0, dtype=bool)
-        last = np.r_[col[1:] != col[:-1], True] if len(col) else first
-        self.smin[col[first]] = slab[first]
-        self.smax[col[last]] = slab[last]
-        width = np.where(has, self.smax - self.smin + 2, 0).astype(np.int64)
-        self.base = np.cumsum(width) - width  # column c's slab starts at slab_start[base[c]:]
-        owner, rank = _expand(width)
-        # first entry of slab smin+rank of column owner = entries before that cell id
-        # (one extra end entry: an empty column at the very end still indexes in range)
-        self.slab_start = np.searchsorted(cell_id, np.r_[owner * ns + self.smin[owner] + rank, ncol * ns]
-                                          ).astype(np.int32)
+        self.smax = np.full(ncol, -1, dtype=np.int32)  # empty column: smax + 1 - smin == 0
+        self.smin[used] = cell_id[head] - used * ns
+        self.smax[used] = cell_id[tail] - used * ns
+        width = np.zeros(ncol, dtype=np.int64)
+        width[used] = self.smax[used] - self.smin[used] + 2
+        self.base = np.cumsum(width) - width  # column c's slab starts are slab_start[base[c]:]
+        # entry i sits in slab table cell base[col] + slab - smin[col]; entries are sorted by it
+        slot = np.repeat(self.base[used] - self.smin[used] - used * ns, tail - head + 1) + cell_id
+        del cell_id
+        # one extra end entry: an empty column at the very end still indexes in range
+        count = np.bincount(slot, minlength=int(width.sum()) + 1)
+        del slot
+        self.slab_start = np.zeros(len(count), dtype=np.int32)
+        np.cumsum(count[:-1], out=self.slab_start[1:])
 
     @property
     def nbytes(self) -> int:
         t = self.table
-        return sum(a.nbytes for a in (t.edges, t.z, t.nz, t.slope, t.lo, t.hi, t.row_of_face, t.face_ids,
+        return sum(a.nbytes for a in (t.edges, t.z, t.nz, t.row_of_face, t.face_ids,
                                       self.tri_ids, self.smin, self.smax, self.base, self.slab_start))
 
     def nearest(self, x: np.ndarray, y: np.ndarray, z: np.ndarray, dz_lo: np.ndarray,
