@@ -1,0 +1,205 @@
+"""Nozzle interference: the geometry shared by the ordering and the checker.
+
+The nozzle is a flat disc of radius tau/2 at the tip plus a cone of side angle alpha above it
+(alpha from the horizontal, so the cone's surface rises tan(alpha) per mm outside the disc). A
+printed bead is a strip of width w whose top is at the height it was laid at. The nozzle at tip
+height z_t ploughs a bead when the bead's top, at its point nearest the tip, is higher than the
+nozzle's lower surface above the bead's near edge:
+
+    z_bead - (z_t + max(0, max(0, d - w/2) - tau/2) * tan(alpha)) > tolerance
+
+with d the XY distance from the tip to the bead's centre line. Measuring at the bead's nearest
+point (not every point of it) keeps the unavoidable tilt of a flat nozzle on a slope, which no
+order can change, out of the count: what is left is the one thing ordering controls, a lower
+bead laid next to an earlier, higher one. Two paths can interfere only closer than
+eps = (tau + w)/2 + dh * cot(alpha) (paper, section 4.1; dh = h conservatively).
+
+`check_program` replays a whole file in print order and counts ploughs (extrusion samples) and
+drags (travel samples) per 10k samples. Beads are compared within a layer only: a layer's
+vertices move by at most h/2, so a bead of the layer below is never above this layer's tip.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .spatial import PointGrid, sample_segments
+
+
+def eps(w: float, tau: float, alpha_deg: float, dh: float) -> float:
+    """Distance under which two paths interfere (paper, section 4.1)."""
+    return (tau + w) / 2.0 + dh / math.tan(math.radians(alpha_deg))
+
+
+def surface_height(d: np.ndarray, w: float, tau: float, alpha_deg: float) -> np.ndarray:
+    """Height of the nozzle's lower surface above the tip over a bead whose centre line is at
+    XY distance d (the bead's near edge is w/2 closer)."""
+    r = np.maximum(0.0, np.asarray(d, float) - w / 2.0)
+    return np.maximum(0.0, r - tau / 2.0) * math.tan(math.radians(alpha_deg))
+
+
+def closest_pairs(q: np.ndarray, sa: np.ndarray, sb: np.ndarray, radius: float,
+                  step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every (query, segment) pair whose XY distance is <= radius.
+
+    q (Q,2) points; segments sa[i] -> sb[i] (S,2). Returns query index, segment index, the
+    distance and the parameter t in [0, 1] of the segment's closest point. Segments are sampled
+    every `step` into a PointGrid; the exact distance is then taken to the segment itself.
+    """
+    q = np.asarray(q, float).reshape(-1, 2)
+    sa = np.asarray(sa, float).reshape(-1, 2)
+    sb = np.asarray(sb, float).reshape(-1, 2)
+    none = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
+    if len(q) == 0 or len(sa) == 0:
+        return none
+    pts, seg = sample_segments(sa, sb, step)
+    r_grid = radius + step / 2.0
+    grid = PointGrid(pts, seg, r_grid)
+    qi, pi = grid.pairs(q, r_grid)
+    if len(qi) == 0:
+        return none
+    si = seg[pi]
+    key = np.unique(qi * len(sa) + si)
+    qi, si = key // len(sa), key % len(sa)
+    a, b = sa[si], sb[si]
+    ab = b - a
+    l2 = np.einsum("ij,ij->i", ab, ab)
+    t = np.where(l2 > 1e-18, np.einsum("ij,ij->i", q[qi] - a, ab) / np.maximum(l2, 1e-18), 0.0)
+    t = np.clip(t, 0.0, 1.0)
+    c = a + ab * t[:, None]
+    d = np.linalg.norm(q[qi] - c, axis=1)
+    ok = d <= radius
+    return qi[ok], si[ok], d[ok], t[ok]
+
+
+def local_nearest(qi: np.ndarray, si: np.ndarray, d: np.ndarray, t: np.ndarray,
+                  prev_seg: np.ndarray, next_seg: np.ndarray) -> np.ndarray:
+    """Mask of the pairs that are a nearest point of their polyline, not merely of one segment.
+
+    A pair clamped to a segment's end is dropped when the adjoining segment of the same
+    polyline is paired with the same query at least as close: the polyline's nearest point is
+    on that one, and comparing heights at the clamped end would measure the slope, not the
+    neighbour. prev_seg/next_seg give the adjoining segment of each segment (-1: none).
+    """
+    keep = np.ones(len(qi), bool)
+    if len(qi) == 0:
+        return keep
+    S = len(prev_seg)
+    key = qi.astype(np.int64) * S + si
+    o = np.argsort(key)
+    ks = key[o]
+
+    def lookup(other: np.ndarray) -> np.ndarray:
+        k2 = qi.astype(np.int64) * S + np.maximum(other, 0)
+        j = np.minimum(np.searchsorted(ks, k2), len(ks) - 1)
+        found = (ks[j] == k2) & (other >= 0)
+        return np.where(found, d[o[j]], np.inf)
+
+    at0 = t <= 1e-9
+    at1 = t >= 1 - 1e-9
+    keep &= ~(at0 & (lookup(prev_seg[si]) < d - 1e-9))
+    keep &= ~(at1 & (lookup(next_seg[si]) <= d + 1e-9))
+    return keep
+
+
+# ---- the checker ---------------------------------------------------------------------------
+
+def _moves(program):
+    """Extrusion and travel rows of a program, in print order."""
+    from .gcode import ARC, MOVE
+    p0 = program.start_xyz
+    p1 = program.xyz
+    moved = np.linalg.norm(p1[:, :2] - p0[:, :2], axis=1) > 1e-9
+    motion = ((program.kind == MOVE) | (program.kind == ARC)) & moved
+    ext = motion & (program.de > 1e-9)
+    return p0, p1, ext, motion & ~ext
+
+
+def _samples(a: np.ndarray, b: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mid-points of pieces <= step along moves a -> b: points, move of each, parameter t."""
+    ln = np.linalg.norm(b[:, :2] - a[:, :2], axis=1)
+    n = np.maximum(1, np.ceil(ln / step).astype(np.int64))
+    row = np.repeat(np.arange(len(a)), n)
+    k = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
+    t = (k + 0.5) / n[row]
+    return a[row] + (b[row] - a[row]) * t[:, None], row, t
+
+
+def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarray, w: float,
+                tau: float, alpha_deg: float, tol: float, chunk: int = 1000, lookback: int = 20000) -> dict:
+    """Ploughs and drags of moves p0[i] -> p1[i] ((n,3), rows in print order).
+
+    Queries are processed in chunks of consecutive samples; each chunk is compared with the
+    earlier beads whose top is above the chunk's lowest tip (lower beads can never be ploughed),
+    which keeps the whole-file replay to a few vectorised queries. Only the last `lookback`
+    extrusion moves before a chunk are looked at: layers go up, so older beads are lower.
+    """
+    step = w / 2.0
+    res = {"ext_samples": 0, "travel_samples": 0, "ploughs": 0, "drags": 0, "plough_max": 0.0,
+           "drag_max": 0.0}
+    ei = np.nonzero(ext)[0]
+    if len(ei) == 0:
+        return res
+    path = np.cumsum(trav)[ei]                # strands: extrusions not broken by a travel
+    seg_len = np.linalg.norm(p1[ei, :2] - p0[ei, :2], axis=1)
+    s0 = np.concatenate([[0.0], np.cumsum(seg_len)[:-1]])
+    btop = np.maximum(p0[ei, 2], p1[ei, 2])
+    joined = np.concatenate([path[1:] == path[:-1], [False]])
+    idx = np.arange(len(ei))
+    next_seg = np.where(joined, idx + 1, -1)
+    prev_seg = np.where(np.concatenate([[False], joined[:-1]]), idx - 1, -1)
+    own_window = eps(w, tau, alpha_deg, 0.0)
+    cot = 1.0 / math.tan(math.radians(alpha_deg))
+    for name, rows in (("ext", ei), ("travel", np.nonzero(trav)[0])):
+        key = "ploughs" if name == "ext" else "drags"
+        if len(rows) == 0:
+            continue
+        q, row_of, tq = _samples(p0[rows], p1[rows], step)
+        res[f"{name}_samples"] = int(len(q))
+        line_of = rows[row_of]
+        for c0 in range(0, len(q), chunk):
+            cq = q[c0:c0 + chunk]
+            cl = line_of[c0:c0 + chunk]
+            zmin = cq[:, 2].min()
+            hi = int(np.searchsorted(ei, cl.max()))
+            lo = max(0, int(np.searchsorted(ei, cl.min())) - lookback)
+            cand = lo + np.nonzero(btop[lo:hi] > zmin + tol)[0]
+            if len(cand) == 0:
+                continue
+            rise = min(float(btop[cand].max() - zmin), 2.0)
+            reach = (tau + w) / 2.0 + rise * cot + 1e-6
+            qi, ci, d, ts = closest_pairs(cq[:, :2], p0[ei[cand], :2], p1[ei[cand], :2], reach, step)
+            si = cand[ci]
+            keep = ei[si] < cl[qi]
+            keep &= local_nearest(qi, si, d, ts, prev_seg, next_seg)
+            if name == "ext":
+                # The strand being laid and what it just laid are one bead, not an earlier one.
+                qseg = np.searchsorted(ei, cl[qi])
+                arc_q = s0[qseg] + seg_len[qseg] * tq[c0 + qi]
+                arc_b = s0[si] + seg_len[si] * ts
+                keep &= ~((path[si] == path[qseg]) & (arc_q - arc_b < own_window))
+            qi, si, d, ts = qi[keep], si[keep], d[keep], ts[keep]
+            zb = p0[ei[si], 2] + (p1[ei[si], 2] - p0[ei[si], 2]) * ts
+            depth = zb - (cq[qi, 2] + surface_height(d, w, tau, alpha_deg))
+            worst = np.full(len(cq), -np.inf)
+            np.maximum.at(worst, qi, depth)
+            res[key] += int((worst > tol).sum())
+            if len(depth):
+                res[f"{key[:-1]}_max"] = max(res[f"{key[:-1]}_max"], float(depth.max()))
+    return res
+
+
+def check_program(program, params, tol: float) -> dict:
+    """Replay a program in print order: ploughs (extrusion samples whose tip is more than `tol`
+    below an earlier bead in reach) and drags (the same for travel samples), with rates per 10k
+    samples. `params` gives w, tau and alpha_deg (an antialias.Params)."""
+    p0, p1, ext, trav = _moves(program)
+    ok = ~program.unsafe
+    r = check_moves(p0, p1, ext & ok, trav & ok, params.w, params.tau, params.alpha_deg, tol)
+    r["plough_max"] = max(0.0, r["plough_max"])
+    r["drag_max"] = max(0.0, r["drag_max"])
+    r["ploughs_per_10k"] = 1e4 * r["ploughs"] / max(1, r["ext_samples"])
+    r["drags_per_10k"] = 1e4 * r["drags"] / max(1, r["travel_samples"])
+    r["tolerance"] = float(tol)
+    return r

@@ -1,0 +1,800 @@
+"""Interference-free ordering of a layer's anti-aliased paths (Song et al., section 4).
+
+1. Interference: touched paths closer than eps = (tau + w)/2 + h cot(alpha) interfere. Every
+   resampled vertex is paired with every path segment within eps (PointGrid); per pair the sign
+   of the height difference at the segment's nearest point says which is lower there.
+2. Splitting (paper, fig. 14): a path is cut where its height order against a neighbour flips,
+   and where it would plough itself (a zigzag going downhill: an earlier, higher part of the same
+   path within reach of a later, lower part), preferring cuts at sharp turns.
+3. Height-constraint graph: A -> B when A and B interfere and A is lower. Cycles (three mutually
+   close paths, or two subpaths whose two sides disagree) are broken by the lowest-first rule:
+   when no subpath is free, the lowest remaining one is released. Each release is counted.
+4. Seams (section 4.2): among the topological orders, minimise the cost of gaps: 0 when the next
+   subpath starts within seam_distance*w of where the last ended, otherwise 1 + theta/(2 pi),
+   theta the angle opening to the outside of the layer's contour there, and nothing for a gap
+   where a gap already is. Branch and bound (prune on cost + lower bound >= best, and finish
+   greedily once no remaining exit/entry pair matches), anytime from a greedy start, within
+   order.time_budget ms. Infill may be reversed; perimeters only with order.reverse_perimeters.
+
+Untouched paths print first, in their source order, as source lines; the touched subpaths follow
+as rewritten paths reached by the writer's own travels. Work is done per object block (between
+M486 / EXCLUDE_OBJECT / "; printing object" markers) so a cancelled object stays cancelled.
+"""
+from __future__ import annotations
+
+import math
+import re
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from . import emit, interference
+from .antialias import Params, PathSet
+from .gcode import ARC, MOVE, Program
+from .spatial import PointGrid
+
+DEFAULTS = {"enabled": True, "time_budget": 100, "seam_distance": 4.0,
+            "reverse_perimeters": False, "plough_tolerance": 0.02}
+
+_PERIMETER = ("perimeter", "wall", "overhang", "contour")
+_REVERSIBLE = ("infill", "skin", "fill", "solid", "ironing")
+_CONTOUR = ("external perimeter", "wall-outer", "outer wall")
+_OBJECT_MARK = re.compile(r"^\s*(M486\b|EXCLUDE_OBJECT_(START|END)\b|;\s*(printing object|stop printing object))",
+                          re.I)
+
+
+def reversible(role: str, reverse_perimeters: bool) -> bool:
+    r = (role or "").lower()
+    if any(k in r for k in _PERIMETER):
+        return reverse_perimeters
+    return any(k in r for k in _REVERSIBLE)
+
+
+# ---- splitting -----------------------------------------------------------------------------
+
+@dataclass
+class Split:
+    """Subpaths of the touched paths: vertex ranges [v0, v1] (inclusive) of the PathSet."""
+
+    parent: np.ndarray      # (n,) path of the PathSet
+    v0: np.ndarray
+    v1: np.ndarray
+    pairs: tuple            # (sample position, neighbour segment start vertex, dz, distance)
+
+
+def _arc(ps: PathSet) -> np.ndarray:
+    """Arc length of every vertex along its path."""
+    d = np.zeros(len(ps.xyz))
+    if len(ps.xyz) > 1:
+        d[1:] = np.linalg.norm(np.diff(ps.xyz[:, :2], axis=0), axis=1)
+    d[ps.off[:-1][np.diff(ps.off) > 0]] = 0.0
+    c = np.cumsum(d)
+    path_of_v = np.repeat(np.arange(len(ps)), np.diff(ps.off))
+    return c - c[ps.off[:-1]][path_of_v]
+
+
+def _turn(ps: PathSet) -> np.ndarray:
+    """Absolute turning angle at every vertex (0 at path ends)."""
+    xy = ps.xyz[:, :2]
+    out = np.zeros(len(xy))
+    if len(xy) < 3:
+        return out
+    a = xy[1:-1] - xy[:-2]
+    b = xy[2:] - xy[1:-1]
+    ang = np.abs(np.arctan2(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0], np.einsum("ij,ij->i", a, b)))
+    out[1:-1] = ang
+    ends = np.concatenate([ps.off[:-1], ps.off[1:] - 1])
+    out[ends[(ends >= 0) & (ends < len(xy))]] = 0.0
+    return out
+
+
+def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float, own: float, step: float,
+                       ident: np.ndarray | None = None, arc: np.ndarray | None = None):
+    """Pairs (position, segment start vertex, dz, distance) of the samples of `paths` (every
+    vertex and every segment's mid-point; a position is a vertex index, +0.5 for a mid-point)
+    against the segments of `paths` within e, at the segment's nearest point (local minima of
+    the polyline only, see interference.local_nearest). dz is the neighbour's height there minus
+    the sample's, less the nozzle surface's height at that distance (interference.
+    surface_height): |dz| > 0 only where printing in the wrong order would plough. Pairs within
+    `own` arc length on the same path are one bead, not neighbours; `ident`/`arc` (per vertex)
+    say which original path and where on it a vertex was, when ps holds pieces of paths."""
+    off = ps.off
+    counts = np.diff(off)[paths]
+    z = np.zeros(0, np.int64)
+    if len(paths) == 0 or counts.sum() == 0:
+        return np.zeros(0), z, np.zeros(0), np.zeros(0)
+    starts = off[:-1][paths]
+    verts = np.repeat(starts, counts) + (np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts))
+    path_of_v = np.repeat(np.arange(len(ps)), np.diff(off))
+    nv = len(path_of_v)
+    segs = verts[np.isin(verts + 1, verts) & (path_of_v[np.minimum(verts + 1, nv - 1)] == path_of_v[verts])]
+    xyz = ps.xyz
+    pos = np.concatenate([verts.astype(float), segs + 0.5])
+    qxyz = np.vstack([xyz[verts], (xyz[segs] + xyz[segs + 1]) / 2])
+    qi, si, d, t = interference.closest_pairs(qxyz[:, :2], xyz[segs, :2], xyz[segs + 1, :2], e, step)
+    nxt = np.searchsorted(segs, segs + 1)
+    nxt_ok = (nxt < len(segs)) & (segs[np.minimum(nxt, len(segs) - 1)] == segs + 1)
+    prv = np.searchsorted(segs, segs - 1)
+    prv_ok = segs[np.minimum(prv, len(segs) - 1)] == segs - 1
+    lm = interference.local_nearest(qi, si, d, t, np.where(prv_ok, prv, -1), np.where(nxt_ok, nxt, -1))
+    qi, si, d, t = qi[lm], si[lm], d[lm], t[lm]
+    q, g = pos[qi], segs[si]
+    zb = xyz[g, 2] + (xyz[g + 1, 2] - xyz[g, 2]) * t
+    # Height difference beyond what the nozzle's surface clears at that distance: positive,
+    # the neighbour is higher than the sample's tip can pass; negative, the sample is higher.
+    raw = zb - qxyz[qi, 2]
+    surf = interference.surface_height(d, params.w, params.tau, params.alpha_deg)
+    dz = np.sign(raw) * np.maximum(0.0, np.abs(raw) - surf)
+    if arc is None:
+        arc = _arc(ps)
+    if ident is None:
+        ident = path_of_v
+    qv = np.floor(q).astype(np.int64)
+    seg_len = np.abs(arc[g + 1] - arc[g])
+    q_arc = np.where(q > qv, (arc[qv] + arc[np.minimum(qv + 1, nv - 1)]) / 2, arc[qv])
+    same = ident[qv] == ident[g]
+    b_arc = arc[g] + np.sign(arc[g + 1] - arc[g]) * t * seg_len
+    far = ~same | (np.abs(q_arc - b_arc) >= own)
+    return q[far], g[far], dz[far], d[far], t[far]
+
+
+def split_paths(ps: PathSet, paths: np.ndarray, params: Params, band: float,
+                ident: np.ndarray | None = None, arc: np.ndarray | None = None) -> np.ndarray:
+    """Cut positions (fractional vertex indices of ps, strictly inside a path) that remove the
+    height-order flips of `paths` against their neighbours and their self-ploughing."""
+    e = interference.eps(params.w, params.tau, params.alpha_deg, ps.h)
+    own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
+    v, g, dz, d, t = interference_pairs(ps, paths, params, e, own, params.w / 2, ident, arc)
+    off = ps.off
+    path_of_v = np.repeat(np.arange(len(ps)), np.diff(off))
+    vi = np.floor(v).astype(np.int64)
+    turn = _turn(ps)
+    cuts: list[float] = []
+
+    # Self-ploughing: an earlier, higher part of the same path near a later, lower one. Every
+    # such interval (earlier position, later position) needs a cut inside it: greedy stabbing,
+    # at a sharp turn inside the interval when there is one.
+    same = path_of_v[vi] == path_of_v[g]
+    pb = g + t
+    bad = same & (((pb < v) & (dz > band)) | ((pb > v) & (dz < -band)))
+    if bad.any():
+        lo = np.minimum(pb[bad], v[bad])
+        hi = np.maximum(pb[bad], v[bad])
+        o = np.argsort(hi, kind="stable")
+        last = -np.inf
+        for l_start, h_end in zip(lo[o].tolist(), hi[o].tolist()):
+            if l_start < last < h_end:
+                continue
+            k_lo, k_hi = int(math.floor(l_start)) + 1, int(math.ceil(h_end)) - 1
+            c = h_end - min(0.25, (h_end - l_start) / 2)
+            if k_lo <= k_hi:
+                seg = turn[k_lo:k_hi + 1]
+                k = int(np.argmax(seg + 1e-6 * np.arange(len(seg))))
+                if seg[k] > math.radians(30):
+                    c = float(k_lo + k)
+            cuts.append(c)
+            last = c
+
+    # Height order flips against a neighbouring piece (fig. 14), pieces being the paths cut
+    # where the self-ploughing said.
+    bnd = np.unique(np.concatenate([off[:-1][paths].astype(float), np.asarray(cuts, float)]))
+    pv = np.searchsorted(bnd, v, "right") - 1
+    pg = np.searchsorted(bnd, g + t, "right") - 1
+    other = pv != pg
+    sgn = np.where(dz > band, 1, np.where(dz < -band, -1, 0))
+    m = other & (sgn != 0)
+    if m.any():
+        vv, kk, ss, dd = v[m], pg[m], sgn[m], d[m]
+        # One verdict per (sample, neighbour piece): the nearest point's.
+        o = np.lexsort((dd, kk, vv))
+        vv, kk, ss = vv[o], kk[o], ss[o]
+        first = np.concatenate([[True], (vv[1:] != vv[:-1]) | (kk[1:] != kk[:-1])])
+        vv, kk, ss = vv[first], kk[first], ss[first]
+        pp = np.searchsorted(bnd, vv, "right") - 1
+        o = np.lexsort((vv, kk, pp))
+        vv, kk, ss, pp = vv[o], kk[o], ss[o], pp[o]
+        flip = (pp[1:] == pp[:-1]) & (kk[1:] == kk[:-1]) & (ss[1:] != ss[:-1])
+        cuts.extend(((vv[:-1][flip] + vv[1:][flip]) / 2).tolist())
+    c = np.asarray(sorted(set(cuts)), float)
+    if len(c) == 0:
+        return c
+    p = path_of_v[np.clip(np.floor(c).astype(np.int64), 0, len(path_of_v) - 1)]
+    inside = (c > off[p] + 1e-3) & (c < off[p + 1] - 1 - 1e-3)
+    return c[inside]
+
+
+# ---- the height-constraint graph ----------------------------------------------------------
+
+def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, rounds: int = 2):
+    """Split until no height order flips (or `rounds` passes): each pass works on the pieces of
+    the last as separate polylines, because a cut makes new path ends whose neighbours see them.
+    A cut inside a segment adds a vertex there. Returns the pieces as a PathSet, the original
+    path of each and, per piece vertex, its fractional vertex position in ps."""
+    runs = [(int(p), float(ps.off[p]), float(ps.off[p + 1] - 1)) for p in paths.tolist()
+            if ps.off[p + 1] - ps.off[p] >= 2]
+    arc0 = _arc(ps)
+    path_of_v = np.repeat(np.arange(len(ps)), np.diff(ps.off))
+    for _ in range(rounds):
+        cur, pmap = _pieces(ps, runs)
+        cuts = split_paths(cur, np.arange(len(cur)), params, band)
+        if len(cuts) == 0:
+            break
+        k0 = np.floor(cuts).astype(np.int64)
+        gpos = pmap[k0] + (pmap[np.minimum(k0 + 1, len(pmap) - 1)] - pmap[k0]) * (cuts - k0)
+        piece_of = np.repeat(np.arange(len(cur)), np.diff(cur.off))[k0]
+        new_runs = []
+        for j, (p, a, b) in enumerate(runs):
+            cs = np.sort(gpos[piece_of == j])
+            cs = cs[(cs > a + 1e-3) & (cs < b - 1e-3)]
+            if len(cs) > 1:
+                cs = cs[np.concatenate([[True], np.diff(cs) > 1e-3])]
+            edges = [a] + cs.tolist() + [b]
+            new_runs.extend((p, edges[i], edges[i + 1]) for i in range(len(edges) - 1))
+        if len(new_runs) == len(runs):
+            break
+        runs = new_runs
+    cur, pmap = _pieces(ps, runs)
+    parent = np.asarray([r[0] for r in runs], np.int64)
+    return cur, parent, pmap
+
+
+def _at(path_of_v: np.ndarray, arc0: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Original path and arc length at fractional vertex positions."""
+    if len(pos) == 0:
+        return np.zeros(0, np.int64), np.zeros(0)
+    k0 = np.clip(np.floor(pos).astype(np.int64), 0, len(arc0) - 1)
+    k1 = np.minimum(k0 + 1, len(arc0) - 1)
+    fr = pos - k0
+    same = path_of_v[k1] == path_of_v[k0]
+    arc = np.where(same, arc0[k0] + (arc0[k1] - arc0[k0]) * fr, arc0[k0])
+    return path_of_v[k0], arc
+
+
+def _pieces(ps: PathSet, runs: list) -> tuple[PathSet, np.ndarray]:
+    """A PathSet whose paths are the runs (path, a, b) of ps between fractional vertex
+    positions a < b, with a vertex added where a run ends inside a segment; extrusion is shared
+    out by length. Also returns each piece vertex's position in ps."""
+    if not runs:
+        z = np.zeros(0, np.int64)
+        return PathSet(ps.z, ps.h, z, z, np.zeros(1, np.int64), np.zeros((0, 3)), np.zeros(0),
+                       np.zeros(0), np.zeros(0), np.zeros(0, bool), [], {}), np.zeros(0)
+    pos_l = []
+    for _, a, b in runs:
+        inner = np.arange(math.floor(a) + 1, math.ceil(b), dtype=float)
+        pos_l.append(np.concatenate([[a], inner[(inner > a) & (inner < b)], [b]]))
+    pos = np.concatenate(pos_l)
+    off = np.concatenate([[0], np.cumsum([len(x) for x in pos_l])]).astype(np.int64)
+    parent = np.asarray([r[0] for r in runs], np.int64)
+    n = len(ps.xyz)
+    k0 = np.clip(np.floor(pos).astype(np.int64), 0, n - 1)
+    last_of_path = (ps.off[1:] - 1)[np.repeat(parent, np.diff(off))]
+    k0 = np.minimum(k0, np.maximum(last_of_path - 1, 0))
+    k1 = np.minimum(k0 + 1, n - 1)
+    fr = (pos - k0)[:, None]
+    xyz = ps.xyz[k0] + (ps.xyz[k1] - ps.xyz[k0]) * fr
+    delta = ps.delta[k0] + (ps.delta[k1] - ps.delta[k0]) * fr[:, 0]
+    prev = np.concatenate([[0.0], pos[:-1]])
+    seg = np.clip(np.floor(prev + 1e-9).astype(np.int64), 0, n - 2)
+    e = ps.e[seg + 1] * (pos - prev)
+    f = ps.f[seg + 1].copy()
+    e[off[:-1]] = 0.0
+    f[off[:-1]] = ps.f[np.minimum(k1[off[:-1]], n - 1)]
+    roles = [ps.role[p] if p < len(ps.role) else "" for p in parent.tolist()]
+    return PathSet(ps.z, ps.h, ps.line_start[parent], ps.line_stop[parent], off, xyz, delta, e, f,
+                   np.ones(len(runs), bool), roles, {}), pos
+
+
+def constraint_edges(pieces: PathSet, params: Params, band: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """Edges A -> B (A lower: print A first) between the pieces, and the number of piece pairs
+    whose two sides disagree (2-cycles, decided by the larger height difference)."""
+    n = len(pieces)
+    e = interference.eps(params.w, params.tau, params.alpha_deg, pieces.h)
+    own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
+    v, g, dz, _, _ = interference_pairs(pieces, np.arange(n), params, e, own, params.w / 2)
+    if n == 0 or len(v) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), 0
+    path_of_v = np.repeat(np.arange(n), np.diff(pieces.off))
+    sv = path_of_v[np.floor(v).astype(np.int64)]
+    sg = path_of_v[g]
+    ok = (sv != sg) & (np.abs(dz) > band)
+    sv, sg, dz = sv[ok], sg[ok], dz[ok]
+    lo = np.where(dz > 0, sv, sg)
+    hi = np.where(dz > 0, sg, sv)
+    wgt = np.abs(dz)
+    key = lo * n + hi
+    if len(key) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), 0
+    uk, inv = np.unique(key, return_inverse=True)
+    wmax = np.zeros(len(uk))
+    np.maximum.at(wmax, inv, wgt)
+    a, b = uk // n, uk % n
+    rev = b * n + a
+    j = np.minimum(np.searchsorted(uk, rev), len(uk) - 1)
+    has_rev = uk[j] == rev
+    w_rev = np.where(has_rev, wmax[j], 0.0)
+    win = (wmax > w_rev) | ((wmax == w_rev) & (a < b))
+    # A pair whose two sides disagree is a 2-cycle; it matters only when the losing side would
+    # still plough by more than the tolerance (2 x band).
+    conflicts = int((has_rev & (a < b) & (np.minimum(wmax, w_rev) > 2 * band)).sum())
+    return a[win], b[win], conflicts
+
+
+def break_cycles(n: int, src: np.ndarray, dst: np.ndarray, height: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Kahn's algorithm; when every remaining subpath waits on another (a cycle), release the
+    lowest one (its remaining incoming edges are dropped). Returns the acyclic edges and the
+    number of releases. Deterministic, O(n + m), never loops forever."""
+    if len(src) == 0:
+        return src, dst, 0
+    indeg = np.bincount(dst, minlength=n).astype(np.int64)
+    order = np.argsort(src, kind="stable")
+    s_sorted, d_sorted = src[order], dst[order]
+    start = np.searchsorted(s_sorted, np.arange(n + 1))
+    alive = np.ones(len(src), bool)
+    done = np.zeros(n, bool)
+    ready = [int(i) for i in np.nonzero(indeg == 0)[0]]
+    rank = np.argsort(np.lexsort((np.arange(n), height)))  # lowest first, then index
+    by_height = np.lexsort((np.arange(n), height)).tolist()
+    hp = 0
+    released = 0
+    left = n
+    while left:
+        if not ready:
+            while done[by_height[hp]]:
+                hp += 1
+            j = by_height[hp]
+            # Drop j's remaining incoming edges.
+            dead = np.nonzero(alive[order] & (d_sorted == j))[0]
+            alive[order[dead]] = False
+            indeg[j] = 0
+            released += 1
+            ready.append(j)
+        j = ready.pop()
+        if done[j]:
+            continue
+        done[j] = True
+        left -= 1
+        for k in range(start[j], start[j + 1]):
+            e = order[k]
+            if alive[e]:
+                t = int(d_sorted[k])
+                indeg[t] -= 1
+                if indeg[t] == 0 and not done[t]:
+                    ready.append(t)
+    del rank
+    return src[alive], dst[alive], released
+
+
+# ---- seams ---------------------------------------------------------------------------------
+
+def contour_theta(ps: PathSet, points: np.ndarray, w: float) -> np.ndarray:
+    """Angle opening to the outside of the layer at each point: the exterior angle of the
+    layer's contour (external perimeters, else the convex hull) at the sharpest contour vertex
+    within 2w, or 2 pi for points away from the contour."""
+    points = np.asarray(points, float).reshape(-1, 2)
+    out = np.full(len(points), 2 * math.pi)
+    loops = [ps.xyz[ps.path(p), :2] for p in range(len(ps))
+             if any(k in (ps.role[p] if p < len(ps.role) else "") for k in _CONTOUR)]
+    loops = [l for l in loops if len(l) >= 3]
+    if not loops and len(ps.xyz) >= 3:
+        hull = _hull(ps.xyz[:, :2])
+        if len(hull) >= 3:
+            loops = [np.vstack([hull, hull[:1]])]
+    if not loops or len(points) == 0:
+        return out
+    vx, ang = [], []
+    for loop in loops:
+        closed = np.linalg.norm(loop[0] - loop[-1]) < w
+        pts = loop[:-1] if closed and len(loop) > 3 else loop
+        prev = np.roll(pts, 1, axis=0)
+        nxt = np.roll(pts, -1, axis=0)
+        a, b = pts - prev, nxt - pts
+        phi = np.arctan2(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0], np.einsum("ij,ij->i", a, b))
+        if not closed:
+            phi[0] = phi[-1] = 0.0
+        side = _model_side(pts, loops)
+        vx.append(pts)
+        ang.append(math.pi + side * phi)
+    vx = np.vstack(vx)
+    ang = np.concatenate(ang)
+    grid = PointGrid(vx, ang, 2 * w)
+    qi, pi = grid.pairs(points)
+    if len(qi):
+        dev = np.abs(ang[pi] - math.pi)
+        o = np.lexsort((-dev, qi))
+        qi, pi = qi[o], pi[o]
+        first = np.concatenate([[True], qi[1:] != qi[:-1]])
+        out[qi[first]] = ang[pi[first]]
+    return np.clip(out, 0.0, 2 * math.pi)
+
+
+def _model_side(pts: np.ndarray, loops: list) -> float:
+    """+1 when the model lies left of the loop's direction, -1 when right (even-odd rule)."""
+    seg = np.roll(pts, -1, axis=0) - pts
+    k = int(np.argmax(np.einsum("ij,ij->i", seg, seg)))
+    mid = pts[k] + seg[k] / 2
+    nrm = np.array([-seg[k, 1], seg[k, 0]]) / max(np.linalg.norm(seg[k]), 1e-12)
+    probe = mid + nrm * 1e-3 * max(1.0, np.linalg.norm(seg[k]))
+    inside = False
+    for l in loops:
+        a, b = l, np.roll(l, -1, axis=0)
+        cross = (a[:, 1] > probe[1]) != (b[:, 1] > probe[1])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = a[:, 0] + (probe[1] - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
+        inside ^= bool((cross & (x > probe[0])).sum() % 2)
+    return 1.0 if inside else -1.0
+
+
+def _hull(xy: np.ndarray) -> np.ndarray:
+    pts = np.unique(np.round(xy, 4), axis=0)
+    if len(pts) < 3:
+        return pts
+    def half(seq):
+        h: list = []
+        for p in seq:
+            while len(h) >= 2 and (h[-1][0] - h[-2][0]) * (p[1] - h[-2][1]) - (h[-1][1] - h[-2][1]) * (p[0] - h[-2][0]) <= 0:
+                h.pop()
+            h.append(p)
+        return h
+    lst = pts.tolist()
+    lower, upper = half(lst), half(lst[::-1])
+    return np.asarray(lower[:-1] + upper[:-1])
+
+
+def seam_count(starts: np.ndarray, ends: np.ndarray, cost_at: np.ndarray, start_xy: np.ndarray,
+               D: float) -> tuple[int, float]:
+    """Gaps made by printing paths (starts[i] -> ends[i]) in this order from start_xy: a gap is a
+    next start farther than D from the last end; it is new (counted, costing cost_at[i]) unless
+    a gap already made is within D."""
+    made = np.zeros((0, 2))
+    cur = np.asarray(start_xy, float)
+    n_gaps, cost = 0, 0.0
+    for i in range(len(starts)):
+        s = starts[i]
+        if np.hypot(*(s - cur)) > D:
+            if not len(made) or np.min(np.hypot(*(made - s).T)) > D:
+                n_gaps += 1
+                cost += float(cost_at[i])
+            made = np.vstack([made, cur[None], s[None]])
+        cur = ends[i]
+    return n_gaps, cost
+
+
+# ---- the search ----------------------------------------------------------------------------
+
+@dataclass
+class SearchResult:
+    order: list            # [(node, reversed)]
+    cost: float
+    greedy_cost: float
+    greedy_order: list
+    expansions: int
+    complete: bool         # the whole tree was searched (or pruned): the order is optimal
+
+
+def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: np.ndarray,
+           src: np.ndarray, dst: np.ndarray, start_xy: np.ndarray, made0: np.ndarray, D: float,
+           budget_s: float, clock: Callable[[], float] = time.perf_counter,
+           max_expansions: int | None = None, branch: int = 3) -> SearchResult:
+    """Seam-minimising topological order of n nodes (paths first[i] -> last[i]).
+
+    gap_cost (n,2): cost of a new gap at the entry of node i forward (0) or reversed (1).
+    Edges src -> dst must be acyclic. made0: points where gaps already are.
+    """
+    n = len(first)
+    if n == 0:
+        return SearchResult([], 0.0, 0.0, [], 0, True)
+    ends = np.empty((2 * n, 2))          # endpoint 2i: first vertex of i, 2i+1: its last
+    ends[0::2], ends[1::2] = first, last
+    allowed = np.ones((n, 2), bool)
+    allowed[:, 1] = can_rev
+    gc = np.where(allowed, gap_cost, np.inf)
+    grid = PointGrid(ends, np.zeros(2 * n), D)
+    qi, pi = grid.pairs(ends)
+    o = np.argsort(qi, kind="stable")
+    qi, pi = qi[o], pi[o]
+    nb_start = np.searchsorted(qi, np.arange(2 * n + 1))
+    nbrs = [pi[nb_start[k]:nb_start[k + 1]] for k in range(2 * n)]
+    d_start = np.hypot(*(ends - start_xy).T)
+    free = np.zeros(2 * n, np.int64)
+    if len(made0):
+        free += (PointGrid(made0, np.zeros(len(made0)), D).max_within(ends, D, default=-1.0) > -0.5)
+    start_nb = np.nonzero(d_start <= D)[0]
+    # Static lower bound: nodes none of whose entries can ever be reached for free.
+    node_of = np.arange(2 * n) // 2
+    other_nb = np.zeros(2 * n, bool)
+    other_nb[qi[node_of[qi] != node_of[pi]]] = True
+    entry_ok = np.column_stack([other_nb[0::2] | (free[0::2] > 0) | (d_start[0::2] <= D),
+                                other_nb[1::2] | (free[1::2] > 0) | (d_start[1::2] <= D)])
+    lonely = ~(entry_ok & allowed).any(axis=1)
+    lonely_cost = np.where(lonely, np.min(gc, axis=1), 0.0)
+    # Matches between different nodes, for the second pruning.
+    partner_cnt = [int(np.sum(node_of[nbrs[2 * i]] != i) + np.sum(node_of[nbrs[2 * i + 1]] != i)) for i in range(n)]
+    nbr_nodes = [np.concatenate([node_of[nbrs[2 * i]], node_of[nbrs[2 * i + 1]]]) for i in range(n)]
+    succ_order = np.argsort(src, kind="stable")
+    s_sorted, d_sorted = src[succ_order], dst[succ_order]
+    s_start = np.searchsorted(s_sorted, np.arange(n + 1))
+    succ = [d_sorted[s_start[i]:s_start[i + 1]] for i in range(n)]
+
+    st = {
+        "placed": np.zeros(n, bool),
+        "indeg": np.bincount(dst, minlength=n).astype(np.int64) if len(dst) else np.zeros(n, np.int64),
+        "free": free, "cur": -1, "cost": 0.0, "seq": [],
+        "lb": float(lonely_cost.sum()), "matches": sum(partner_cnt),
+    }
+    undo_log: list = []
+
+    def candidates(limit: int):
+        avail = np.nonzero(~st["placed"] & (st["indeg"] == 0))[0]
+        if len(avail) == 0:
+            return []
+        cur_xy = start_xy if st["cur"] < 0 else ends[st["cur"]]
+        out = []
+        for ori in (0, 1):
+            cand = avail if ori == 0 else avail[can_rev[avail]]
+            if len(cand) == 0:
+                continue
+            k = 2 * cand + ori
+            d = np.hypot(*(ends[k] - cur_xy).T)
+            c = np.where((d <= D) | (st["free"][k] > 0), 0.0, gc[cand, ori])
+            out.append((c, d, cand, np.full(len(cand), ori)))
+        c = np.concatenate([x[0] for x in out])
+        d = np.concatenate([x[1] for x in out])
+        nodes = np.concatenate([x[2] for x in out])
+        oris = np.concatenate([x[3] for x in out])
+        take = np.lexsort((nodes, d, c))[:limit]
+        return [(float(c[i]), float(d[i]), int(nodes[i]), int(oris[i])) for i in take]
+
+    def apply(c: float, d: float, j: int, ori: int) -> None:
+        placed = st["placed"]
+        placed[j] = True
+        for t in succ[j]:
+            st["indeg"][t] -= 1
+        bumped = []
+        if d > D:
+            made = [2 * j + ori]
+            if st["cur"] >= 0:
+                made.append(st["cur"])
+            for k in made:
+                bumped.append(nbrs[k])
+            if st["cur"] < 0:
+                bumped.append(start_nb)
+            for b in bumped:
+                st["free"][b] += 1
+        lost = 0
+        for t in nbr_nodes[j].tolist():
+            if t != j and not placed[t]:
+                lost += 1
+        lost = 2 * lost
+        undo_log.append((j, st["cur"], c, bumped, lost))
+        st["matches"] -= lost
+        st["lb"] -= lonely_cost[j]
+        st["cost"] += c
+        st["cur"] = 2 * j + (1 - ori)
+        st["seq"].append((j, bool(ori)))
+
+    def undo() -> None:
+        j, cur, c, bumped, lost = undo_log.pop()
+        st["placed"][j] = False
+        for t in succ[j]:
+            st["indeg"][t] += 1
+        for b in bumped:
+            st["free"][b] -= 1
+        st["matches"] += lost
+        st["lb"] += lonely_cost[j]
+        st["cost"] -= c
+        st["cur"] = cur
+        st["seq"].pop()
+
+    def greedy_finish() -> tuple[float, list]:
+        depth = 0
+        while True:
+            cands = candidates(1)
+            if not cands:
+                break
+            apply(*cands[0])
+            depth += 1
+        if len(st["seq"]) < n:      # cannot happen with an acyclic graph; never hang or drop
+            raise RuntimeError("order: constraint graph has a cycle after breaking")
+        result = (st["cost"], list(st["seq"]))
+        for _ in range(depth):
+            undo()
+        return result
+
+    g_cost, g_order = greedy_finish()
+    best_cost, best_order = g_cost, g_order
+    t0 = clock()
+    expansions = 0
+    complete = True
+    stack = [[candidates(branch), 0]]
+    while stack:
+        if best_cost <= 1e-12:
+            break
+        expansions += 1
+        if (max_expansions is not None and expansions > max_expansions) or \
+                (expansions % 16 == 0 and clock() - t0 > budget_s):
+            complete = False
+            break
+        frame = stack[-1]
+        if frame[1] >= len(frame[0]):
+            stack.pop()
+            if stack:
+                undo()
+            continue
+        c, d, j, ori = frame[0][frame[1]]
+        frame[1] += 1
+        if st["cost"] + c + st["lb"] - lonely_cost[j] >= best_cost - 1e-9:
+            continue
+        apply(c, d, j, ori)
+        if len(st["seq"]) == n:
+            if st["cost"] < best_cost - 1e-9:
+                best_cost, best_order = st["cost"], list(st["seq"])
+            undo()
+            continue
+        if st["matches"] <= 0:
+            # No exit/entry pair left to match: every further step is a gap; finish greedily.
+            cost, seq = greedy_finish()
+            if cost < best_cost - 1e-9:
+                best_cost, best_order = cost, seq
+            undo()
+            continue
+        stack.append([candidates(branch), 0])
+    while undo_log:
+        undo()
+    return SearchResult(best_order, best_cost, g_cost, g_order, expansions, complete)
+
+
+# ---- the hook ------------------------------------------------------------------------------
+
+def _blocks(program: Program, a: int, b: int) -> list[tuple[int, int]]:
+    marks = [i for i in range(a, b) if _OBJECT_MARK.match(program.lines[i])]
+    cuts = [a] + [m for m in marks if m > a] + [b]
+    return [(cuts[i], cuts[i + 1]) for i in range(len(cuts) - 1) if cuts[i + 1] > cuts[i]]
+
+
+def _subset(ps: PathSet, sp: Split, order: list) -> PathSet:
+    """A PathSet of the ordered subpaths, reversed where the order says so."""
+    xs, ds, es, fs, off = [], [], [], [], [0]
+    for j, rev in order:
+        sl = slice(int(sp.v0[j]), int(sp.v1[j]) + 1)
+        xyz, delta, e, f = ps.xyz[sl], ps.delta[sl], ps.e[sl].copy(), ps.f[sl].copy()
+        e[0] = 0.0
+        if rev:
+            xyz, delta = xyz[::-1], delta[::-1]
+            e = np.concatenate([[0.0], e[:0:-1]])
+            f = np.concatenate([[f[-1]], f[:0:-1]])
+        xs.append(xyz)
+        ds.append(delta)
+        es.append(e)
+        fs.append(f)
+        off.append(off[-1] + len(xyz))
+    par = np.asarray([int(sp.parent[j]) for j, _ in order], np.int64)
+    if not order:
+        return PathSet(ps.z, ps.h, par, par, np.zeros(1, np.int64), np.zeros((0, 3)), np.zeros(0),
+                       np.zeros(0), np.zeros(0), np.zeros(0, bool), [], {})
+    return PathSet(ps.z, ps.h, ps.line_start[par], ps.line_stop[par], np.asarray(off, np.int64),
+                   np.vstack(xs), np.concatenate(ds), np.concatenate(es), np.concatenate(fs),
+                   np.ones(len(order), bool), [ps.role[p] for p in par.tolist()], {})
+
+
+def _cfg(order_cfg: dict | None) -> dict:
+    c = dict(DEFAULTS)
+    c.update(order_cfg or {})
+    return c
+
+
+def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
+                order_cfg: dict | None = None, clock: Callable[[], float] = time.perf_counter
+                ) -> tuple[emit.Plan, dict]:
+    """Plan for lines [a, b): untouched paths in place, then the touched ones split and ordered.
+
+    Stats: subpaths, cycles_broken, seams_before, seams_after (ints), plus seams_greedy,
+    edges and expansions for the benchmarks.
+    """
+    cfg = _cfg(order_cfg)
+    D = float(cfg["seam_distance"]) * params.w
+    band = float(cfg["plough_tolerance"]) / 2.0
+    budget = float(cfg["time_budget"]) / 1000.0
+    deadline_share = budget
+    touched = np.nonzero(ps.touched)[0]
+    stats = {"subpaths": 0, "cycles_broken": 0, "seams_before": 0, "seams_after": 0,
+             "seams_greedy": 0, "edges": 0, "expansions": 0}
+    if len(touched) == 0:
+        return emit.in_place_plan(ps, a, b), stats
+    first_v = ps.xyz[ps.off[:-1], :2]
+    last_v = ps.xyz[np.maximum(ps.off[1:] - 1, 0), :2]
+    theta_first = contour_theta(ps, first_v, params.w)
+    arc0 = _arc(ps)
+    items: list = []
+    ordered: list = []             # (Split, SearchResult order) per block, in plan order
+    blocks = _blocks(program, a, b)
+    paths_in = [np.nonzero((ps.line_start >= s) & (ps.line_start < t))[0] for s, t in blocks]
+    n_blocks_with = sum(1 for pin in paths_in if ps.touched[pin].any())
+    sub_ps_parts: list = []
+    for (s, t), pin in zip(blocks, paths_in):
+        tin = pin[ps.touched[pin]]
+        start_xy = program.start_xyz[s, :2]
+        if len(tin) == 0:
+            items.append(("src", s, t))
+            continue
+        # Seams of the slicer's own order.
+        nb, _ = seam_count(first_v[pin], last_v[pin], 1 + theta_first[pin] / (2 * math.pi), start_xy, D)
+        stats["seams_before"] += nb
+        # Source lines of the block without its touched paths; the touched ones go after the
+        # block's last extrusion, where the source is never retracted.
+        ext = np.nonzero(program.extruding[s:t])[0]
+        ins = s + int(ext[-1]) + 1 if len(ext) else t
+        cur = s
+        for p in tin.tolist():
+            ls, lt = int(ps.line_start[p]), int(ps.line_stop[p])
+            if ls > cur:
+                items.append(("src", cur, ls))
+            cur = lt
+        if ins > cur:
+            items.append(("src", cur, ins))
+        # Where the printer is when the reordered paths begin: after the last kept move.
+        kept = np.ones(ins - s, bool)
+        for p in tin.tolist():
+            kept[int(ps.line_start[p]) - s:int(ps.line_stop[p]) - s] = False
+        moves = np.nonzero(kept & np.isin(program.kind[s:ins], (MOVE, ARC)))[0]
+        here = program.xyz[s + int(moves[-1]), :2] if len(moves) else start_xy
+        # Split only where either order would plough by more than the tolerance; order by
+        # anything beyond half of it.
+        pieces, parent, pmap = split_all(ps, tin, params, 2 * band)
+        path_of_v = np.repeat(np.arange(len(ps)), np.diff(ps.off))
+        src_e, dst_e, conflicts = constraint_edges(pieces, params, band)
+        height = np.array([pieces.xyz[pieces.path(j), 2].mean() for j in range(len(pieces))])
+        src_e, dst_e, released = break_cycles(len(pieces), src_e, dst_e, height)
+        sp = Split(parent, pieces.off[:-1], pieces.off[1:] - 1, ())
+        stats["cycles_broken"] += conflicts + released
+        stats["edges"] += int(len(src_e))
+        stats["subpaths"] += int(len(sp.v0))
+        first = pieces.xyz[sp.v0, :2]
+        last = pieces.xyz[sp.v1, :2]
+        theta = contour_theta(ps, np.vstack([first, last]), params.w)
+        gap_cost = np.column_stack([1 + theta[:len(first)] / (2 * math.pi), 1 + theta[len(first):] / (2 * math.pi)])
+        can_rev = np.array([reversible(ps.role[p] if p < len(ps.role) else "", bool(cfg["reverse_perimeters"]))
+                            for p in sp.parent.tolist()], bool)
+        # Gaps the untouched paths already made in this block.
+        un = pin[~ps.touched[pin]]
+        made0 = np.vstack([first_v[un], last_v[un]]) if len(un) else np.zeros((0, 2))
+        res = search(first, last, can_rev, gap_cost, src_e, dst_e, here, made0, D,
+                     deadline_share / max(1, n_blocks_with), clock=clock)
+        stats["expansions"] += res.expansions
+        # Seams of the whole block: untouched in order, then the subpaths.
+        def seams_of(order):
+            fs = [first_v[un]] + [np.array([(last if r else first)[j] for j, r in order]).reshape(-1, 2)]
+            ls = [last_v[un]] + [np.array([(first if r else last)[j] for j, r in order]).reshape(-1, 2)]
+            cs = [1 + theta_first[un] / (2 * math.pi)] + [np.array([gap_cost[j, int(r)] for j, r in order])]
+            return seam_count(np.vstack(fs), np.vstack(ls), np.concatenate(cs), start_xy, D)[0]
+        stats["seams_after"] += seams_of(res.order)
+        stats["seams_greedy"] += seams_of(res.greedy_order)
+        base = sum(len(x) for x in sub_ps_parts)
+        part = _subset(pieces, Split(np.arange(len(pieces)), sp.v0, sp.v1, ()), res.order)
+        part.line_start, part.line_stop = ps.line_start[parent[[j for j, _ in res.order]]], ps.line_stop[parent[[j for j, _ in res.order]]]
+        sub_ps_parts.append(part)
+        for k in range(len(part)):
+            items.append(("path", base + k, True))
+        if t > ins:
+            items.append(("src", ins, t))
+    paths = _concat(ps, sub_ps_parts)
+    return emit.Plan(items, paths), stats
+
+
+def _concat(ps: PathSet, parts: list) -> PathSet:
+    parts = [p for p in parts if len(p)]
+    if not parts:
+        return _subset(ps, Split(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64), ()), [])
+    if len(parts) == 1:
+        return parts[0]
+    off = [np.zeros(1, np.int64)]
+    base = 0
+    for p in parts:
+        off.append(p.off[1:] + base)
+        base += int(p.off[-1])
+    return PathSet(ps.z, ps.h, np.concatenate([p.line_start for p in parts]),
+                   np.concatenate([p.line_stop for p in parts]), np.concatenate(off),
+                   np.vstack([p.xyz for p in parts]), np.concatenate([p.delta for p in parts]),
+                   np.concatenate([p.e for p in parts]), np.concatenate([p.f for p in parts]),
+                   np.concatenate([p.touched for p in parts]), sum((p.role for p in parts), []), {})

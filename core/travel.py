@@ -1,0 +1,177 @@
+"""Travels the writer adds itself: to a reordered path's start, or back onto the source's track.
+
+Retraction is done the way the file does it, with settings inferred from the file (length and
+speed of its retract and unretract moves, firmware G10/G11, Z-hop height, travel feed and the
+shortest travel it retracts for), so a reordered layer strings and oozes like the slicer's own.
+Travels rise over raised beads that are within reach of the nozzle, cone included.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .gcode import FW_RETRACT, MOVE, Program, fmt
+from .interference import surface_height
+from .spatial import PointGrid, sample_segments
+
+
+@dataclass(frozen=True)
+class Retraction:
+    length: float = 0.0        # mm of filament per retraction; 0: the file does not retract
+    speed: float = 2100.0      # mm/min of the retract move
+    restart: float = 0.0       # mm of filament per unretract
+    restart_speed: float = 2100.0
+    min_travel: float = 2.0    # mm: shorter travels are not retracted
+    travel_f: float = 9000.0   # mm/min
+    hop: float = 0.0           # mm of Z lift the file uses on retracted travels
+    firmware: bool = False     # G10/G11
+
+
+_CACHE: dict[int, tuple[int, Retraction]] = {}
+
+
+def infer(program: Program) -> Retraction:
+    """Retraction as the file does it (cached per program)."""
+    hit = _CACHE.get(id(program))
+    if hit is not None and hit[0] == len(program):
+        return hit[1]
+    r = _infer(program)
+    if len(_CACHE) > 8:
+        _CACHE.clear()
+    _CACHE[id(program)] = (len(program), r)
+    return r
+
+
+def _infer(program: Program) -> Retraction:
+    p0, p1 = program.start_xyz, program.xyz
+    moved = np.linalg.norm(p1[:, :2] - p0[:, :2], axis=1) > 1e-9
+    move = (program.kind == MOVE) & ~program.unsafe
+    e_only = move & ~moved & program.has_e
+    ret = np.nonzero(e_only & (program.de < -1e-6))[0]
+    unret = np.nonzero(e_only & (program.de > 1e-6))[0]
+    fw = bool((program.kind == FW_RETRACT).any())
+    trav = np.nonzero(move & moved & (program.de <= 1e-9))[0]
+    travel_f = float(np.median(program.f[trav])) if len(trav) else 9000.0
+    length = float(np.median(-program.de[ret])) if len(ret) else 0.0
+    speed = float(np.median(program.f[ret])) if len(ret) else 2100.0
+    restart = float(np.median(program.de[unret])) if len(unret) else length
+    restart_speed = float(np.median(program.f[unret])) if len(unret) else speed
+    # Which travels ran retracted: the last E event before them was a retraction.
+    events = np.nonzero(e_only | (program.kind == FW_RETRACT) | (program.de > 1e-9))[0]
+    hop, min_travel = 0.0, float(program.hints.get("retract_before_travel", 0.0) or 0.0)
+    if len(trav) and len(events):
+        k = np.searchsorted(events, trav) - 1
+        ok = k >= 0
+        last = events[np.maximum(k, 0)]
+        retracted = ok & ((program.de[last] < -1e-6) | (program.kind[last] == FW_RETRACT))
+        ln = np.linalg.norm(p1[trav, :2] - p0[trav, :2], axis=1)
+        if not min_travel and retracted.any():
+            min_travel = float(ln[retracted].min()) * 0.999
+        # Z-hop: retracted travels above the Z of the last extrusion before them.
+        ext = np.nonzero(program.extruding)[0]
+        if len(ext) and retracted.any():
+            j = np.searchsorted(ext, trav[retracted]) - 1
+            good = j >= 0
+            dz = p0[trav[retracted][good], 2] - p1[ext[j[good]], 2]
+            lifted = dz[(dz > 1e-3) & (dz < 5.0)]
+            if len(lifted) > 0.5 * max(1, len(dz)):
+                hop = float(np.median(lifted))
+    return Retraction(length, speed, restart, restart_speed, min_travel or 2.0, travel_f, hop, fw)
+
+
+class Beads:
+    """Raised beads a travel must clear: dense samples with their top Z and print position."""
+
+    def __init__(self, xy: np.ndarray, top: np.ndarray, pos: np.ndarray, params, rise: float) -> None:
+        self.params = params
+        cot = 1.0 / math.tan(math.radians(params.alpha_deg))
+        self.reach = (params.tau + params.w) / 2.0 + max(0.0, rise) * cot + params.w / 4
+        self.top = np.asarray(top, float)
+        self.pos = np.asarray(pos, np.int64)
+        self.grid = PointGrid(xy, self.top, self.reach) if len(self.top) else None
+
+    @classmethod
+    def from_paths(cls, xyz: np.ndarray, off: np.ndarray, delta: np.ndarray, pos_of_path: np.ndarray,
+                   params) -> "Beads":
+        """Segments of raised vertices, resampled every w/4, each tagged with its path's plan
+        position (beads of paths printed later do not exist yet for a travel)."""
+        nv = len(xyz)
+        path_of_v = np.repeat(np.arange(len(off) - 1), np.diff(off))
+        first = np.zeros(nv, bool)
+        first[off[:-1][np.diff(off) > 0]] = True
+        raised = delta > 1e-6
+        seg_end = np.nonzero(~first & (raised | np.roll(raised, 1)))[0]
+        if len(seg_end) == 0:
+            return cls(np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.int64), params, 0.0)
+        a3, b3 = xyz[seg_end - 1], xyz[seg_end]
+        pts, seg = sample_segments(a3[:, :2], b3[:, :2], params.w / 4)
+        ln = np.linalg.norm(b3[:, :2] - a3[:, :2], axis=1)
+        t = np.linalg.norm(pts - a3[seg, :2], axis=1) / np.maximum(ln[seg], 1e-12)
+        top = a3[seg, 2] + (b3[seg, 2] - a3[seg, 2]) * np.clip(t, 0, 1)
+        pos = pos_of_path[path_of_v[seg_end[seg]]]
+        return cls(pts, top, pos, params, float(delta.max()) if len(delta) else 0.0)
+
+    def need(self, starts: np.ndarray, ends: np.ndarray, before: np.ndarray | int) -> np.ndarray:
+        """Lowest safe tip Z for travels starts[i] -> ends[i] over the beads printed before
+        plan position before[i] (-inf where none is in reach); clearance included."""
+        out = np.full(len(starts), -np.inf)
+        if self.grid is None or len(starts) == 0:
+            return out
+        pts, seg = sample_segments(np.asarray(starts, float), np.asarray(ends, float), self.params.w / 4)
+        qi, bi = self.grid.pairs(pts, self.reach)
+        before = np.broadcast_to(np.asarray(before), (len(starts),))
+        ok = self.pos[bi] < before[seg[qi]]
+        qi, bi = qi[ok], bi[ok]
+        if len(qi) == 0:
+            return out
+        d = np.linalg.norm(pts[qi] - self.grid.xy[bi], axis=1)
+        p = self.params
+        z = self.top[bi] - surface_height(d, p.w, p.tau, p.alpha_deg)
+        np.maximum.at(out, seg[qi], z)
+        return out + p.clearance
+
+
+def travel_lines(src_xyz: tuple, dst_xyz: tuple, need_z: float, rel_e: bool, e_abs: float | None,
+                 r: Retraction, cur_f: float) -> tuple[list[str], float]:
+    """G-code for a travel from src_xyz to dst_xyz (tip Z), lifted to at least need_z, with a
+    retraction around it when the file would retract for that distance. Returns the lines and
+    the feed rate in force after them. In absolute E mode e_abs is the printer's E count, which
+    the travel leaves unchanged (retract and unretract cancel)."""
+    out: list[str] = []
+    dist = math.hypot(dst_xyz[0] - src_xyz[0], dst_xyz[1] - src_xyz[1])
+    f = cur_f
+    retract = dist >= r.min_travel and (r.firmware or r.length > 0)
+    if retract:
+        if r.firmware:
+            out.append("G10")
+        elif rel_e:
+            out.append(f"G1 E{fmt(-r.length, 5)} F{fmt(r.speed, 1)}")
+            f = r.speed
+        else:
+            out.append(f"G1 E{fmt(e_abs - r.length, 5)} F{fmt(r.speed, 1)}")
+            f = r.speed
+    z = src_xyz[2]
+    up = max(z, need_z if np.isfinite(need_z) else -np.inf, dst_xyz[2])
+    if retract and r.hop > 0:
+        up = max(up, z + r.hop)
+    if up > z + 5e-4:
+        out.append(f"G1 Z{fmt(up, 3)}")
+        z = up
+    if dist > 1e-6:
+        out.append(f"G1 X{fmt(dst_xyz[0], 3)} Y{fmt(dst_xyz[1], 3)} F{fmt(r.travel_f, 1)}")
+        f = r.travel_f
+    if abs(z - dst_xyz[2]) > 5e-4:
+        out.append(f"G1 Z{fmt(dst_xyz[2], 3)}")
+    if retract:
+        if r.firmware:
+            out.append("G11")
+        elif rel_e:
+            out.append(f"G1 E{fmt(r.restart, 5)} F{fmt(r.restart_speed, 1)}")
+            f = r.restart_speed
+        else:
+            # Unretract by the file's restart amount would drift the count: return to e_abs.
+            out.append(f"G1 E{fmt(e_abs, 5)} F{fmt(r.restart_speed, 1)}")
+            f = r.restart_speed
+    return out, f
