@@ -7,6 +7,8 @@ One interface, two backends chosen once at construction:
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from .errors import SublayerError
@@ -15,6 +17,7 @@ from .raycast_numpy import NumpyCaster
 BACKENDS = ("auto", "numpy", "embree")
 
 
+@functools.cache
 def embree_available() -> bool:
     """True when embreex imports and answers one ray on a one-triangle scene correctly."""
     try:

@@ -125,54 +125,80 @@ class NumpyCaster:
             table.reorder(order)
             tri, lo, hi = tri[order], lo[order], hi[order]
         normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        del tri
-        # |dz/dx| + |dz/dy| of each plane (non-vertical, so finite): bounds z across one cell
-        slope = np.abs(normal[:, :2]).sum(axis=1) / np.maximum(np.abs(normal[:, 2]), 1e-300)
-        del normal
-        bounds = (lo, hi, slope) if len(table) else (lo[:0], hi[:0], slope[:0])
+        # the plane z = px x + py y + pz of each (non-vertical) triangle
+        with np.errstate(divide="ignore", invalid="ignore"):  # only the no-triangle placeholder
+            px, py = -normal[:, 0] / normal[:, 2], -normal[:, 1] / normal[:, 2]
+        plane = np.stack([px, py, tri[:, 0, 2] - px * tri[:, 0, 0] - py * tri[:, 0, 1]])
+        geometry = (np.ascontiguousarray(tri[:, :, :2]), lo[:, 2].copy(), hi[:, 2].copy(), plane)
+        del tri, lo, hi, normal, px, py, plane
+        if not len(table):
+            geometry = tuple(g[..., :0] if g.ndim == 2 else g[:0] for g in geometry)
         while True:
             self.shape = np.floor(self.extent / [self.cell, self.cell, self.slab]).astype(np.int64) + 1
-            entries = list(self._entries(*bounds))
+            entries = list(self._entries(*geometry))
             if len(entries[0]) <= max_entries:
                 break
             self.cell *= 1.25
-        del bounds, lo, hi, slope
+        del geometry
         self._index(entries)
 
-    def _entries(self, lo: np.ndarray, hi: np.ndarray, slope: np.ndarray, chunk: int = 1 << 16
-                 ) -> tuple[np.ndarray, np.ndarray]:
-        """(triangle, cell id) pairs: the cells each triangle really overlaps, not just its bbox."""
-        t = self.table
+    def _strips(self, xy: np.ndarray, tri: np.ndarray, ix: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Cell rows [iy0, iy1] that triangle tri covers inside the column strip ix (exactly: the
+        triangle cut by the strip is convex, so its y extent is that of its edges cut by the strip)."""
+        p = xy[tri]  # (m, 3, 2)
+        x = p[:, 0, 0], p[:, 1, 0], p[:, 2, 0]
+        xa = np.maximum(self.origin[0] + ix * self.cell, np.minimum(np.minimum(x[0], x[1]), x[2]))
+        xb = np.minimum(self.origin[0] + (ix + 1) * self.cell, np.maximum(np.maximum(x[0], x[1]), x[2]))
+        y0 = np.full(len(tri), np.inf)
+        y1 = np.full(len(tri), -np.inf)
+        for k in range(3):
+            a, b = p[:, k], p[:, (k + 1) % 3]
+            lo_x, hi_x = np.minimum(a[:, 0], b[:, 0]), np.maximum(a[:, 0], b[:, 0])
+            u, v = np.maximum(xa, lo_x), np.minimum(xb, hi_x)  # the edge's x range in the strip
+            dx = b[:, 0] - a[:, 0]
+            slope = np.divide(b[:, 1] - a[:, 1], dx, out=np.zeros(len(tri)), where=dx != 0)
+            ya = np.where(dx != 0, a[:, 1] + (u - a[:, 0]) * slope, a[:, 1])
+            yb = np.where(dx != 0, a[:, 1] + (v - a[:, 0]) * slope, b[:, 1])
+            ok = u <= v
+            y0 = np.where(ok, np.minimum(y0, np.minimum(ya, yb)), y0)
+            y1 = np.where(ok, np.maximum(y1, np.maximum(ya, yb)), y1)
+        pad = 1e-9 * float(self.extent[:2].max())
+        iy0 = np.floor((y0 - pad - self.origin[1]) / self.cell)
+        iy1 = np.floor((y1 + pad - self.origin[1]) / self.cell)
+        ny = int(self.shape[1])
+        return np.clip(iy0, 0, ny - 1).astype(np.int64), np.clip(iy1, -1, ny - 1).astype(np.int64)
+
+    def _entries(self, xy: np.ndarray, zlo: np.ndarray, zhi: np.ndarray, plane: np.ndarray,
+                 chunk: int = 1 << 16) -> tuple[np.ndarray, np.ndarray]:
+        """(triangle, cell id) pairs: the cells each triangle really overlaps, in the z slabs
+        its plane can reach inside that cell (not just its bounding box)."""
         _, ny, ns = (int(v) for v in self.shape)
-        i0 = np.floor((lo[:, :2] - self.origin[:2]) / self.cell).astype(np.int64)
-        i1 = np.floor((hi[:, :2] - self.origin[:2]) / self.cell).astype(np.int64)
-        span = i1 - i0 + 1
-        count = span[:, 0] * span[:, 1]
-        half = 0.5 * self.cell * (1 + 1e-6)
+        x = xy[:, 0, 0], xy[:, 1, 0], xy[:, 2, 0]
+        ix0 = np.floor((np.minimum(np.minimum(x[0], x[1]), x[2]) - self.origin[0]) / self.cell).astype(np.int64)
+        ix1 = np.floor((np.maximum(np.maximum(x[0], x[1]), x[2]) - self.origin[0]) / self.cell).astype(np.int64)
+        count = ix1 - ix0 + 1
+        half = 0.5 * self.cell
+        reach_all = (np.abs(plane[0]) + np.abs(plane[1])) * half * (1 + 1e-9)
         ends = np.unique(np.searchsorted(np.cumsum(count), np.arange(0, int(count.sum()), chunk), "right"))
         ends = np.r_[ends[ends > 0], len(count)]
         out_t, out_c = [np.empty(0, dtype=np.int32)], [np.empty(0, dtype=np.int64)]
-        for a, b in zip(np.r_[0, ends[:-1]], ends):  # chunks of ~chunk candidate cells bound memory
+        for a, b in zip(np.r_[0, ends[:-1]], ends):  # chunks of ~chunk strips bound memory
             own, rank = _expand(count[a:b])
             tri = own + a
-            ix = i0[tri, 0] + rank // span[tri, 1]
-            iy = i0[tri, 1] + rank % span[tri, 1]
+            ix = ix0[tri] + rank
+            iy0, iy1 = self._strips(xy, tri, ix)
+            own, rank = _expand(np.maximum(iy1 - iy0 + 1, 0))
+            tri, ix, iy = tri[own], ix[own], iy0[own] + rank
             cx = self.origin[0] + (ix + 0.5) * self.cell
             cy = self.origin[1] + (iy + 0.5) * self.cell
-            e = t.edge_functions(tri, cx, cy)
-            # separating axis: the cell lies wholly outside one edge -> no overlap
-            keep = np.ones(len(tri), dtype=bool)
-            for k in range(3):
-                keep &= e[k] + (np.abs(t.edges[3 * k, tri]) + np.abs(t.edges[3 * k + 1, tri])) * half >= 0
-            tri, ix, iy = tri[keep], ix[keep], iy[keep]
-            zc = t.height(tri, [v[keep] for v in e])  # plane height at the cell centre
-            reach = slope[tri] * half
+            zc = plane[0, tri] * cx + plane[1, tri] * cy + plane[2, tri]  # plane at the cell centre
+            reach = reach_all[tri]
             # fmax/fmin: a nan height (degenerate sliver) falls back to the triangle's z range
-            z0 = np.fmax(lo[tri, 2], zc - reach) - self._zpad
-            z1 = np.fmin(hi[tri, 2], zc + reach) + self._zpad
+            z0 = np.fmax(zlo[tri], zc - reach) - self._zpad
+            z1 = np.fmin(zhi[tri], zc + reach) + self._zpad
             s0 = np.clip(np.floor((z0 - self.origin[2]) / self.slab), 0, ns - 1).astype(np.int64)
             s1 = np.clip(np.floor((z1 - self.origin[2]) / self.slab), 0, ns - 1).astype(np.int64)
-            own, rank = _expand(s1 - s0 + 1)
+            own, rank = _expand(np.maximum(s1 - s0 + 1, 1))
             out_t.append(tri[own].astype(np.int32))
             out_c.append((ix[own] * ny + iy[own]) * ns + s0[own] + rank)
         return np.concatenate(out_t), np.concatenate(out_c)
