@@ -181,7 +181,8 @@ class NumpyCaster:
         reach_all = (np.abs(plane[0]) + np.abs(plane[1])) * half * (1 + 1e-9)
         ends = np.unique(np.searchsorted(np.cumsum(count), np.arange(0, int(count.sum()), chunk), "right"))
         ends = np.r_[ends[ends > 0], len(count)]
-        out_t, out_c = [np.empty(0, dtype=np.int32)], [np.empty(0, dtype=np.int64)]
+        cell_type = np.int32 if int(np.prod(self.shape)) < 2**31 else np.int64  # halves the sort
+        out_t, out_c = [np.empty(0, dtype=np.int32)], [np.empty(0, dtype=cell_type)]
         for a, b in zip(np.r_[0, ends[:-1]], ends):  # chunks of ~chunk strips bound memory
             own, rank = _expand(count[a:b])
             tri = own + a
@@ -200,7 +201,7 @@ class NumpyCaster:
             s1 = np.clip(np.floor((z1 - self.origin[2]) / self.slab), 0, ns - 1).astype(np.int64)
             own, rank = _expand(np.maximum(s1 - s0 + 1, 1))
             out_t.append(tri[own].astype(np.int32))
-            out_c.append((ix[own] * ny + iy[own]) * ns + s0[own] + rank)
+            out_c.append(((ix[own] * ny + iy[own]) * ns + s0[own] + rank).astype(cell_type))
         return np.concatenate(out_t), np.concatenate(out_c)
 
     def _index(self, entries: list[np.ndarray]) -> None:
@@ -228,7 +229,8 @@ class NumpyCaster:
         width[used] = self.smax[used] - self.smin[used] + 2
         self.base = np.cumsum(width) - width  # column c's slab starts are slab_start[base[c]:]
         # entry i sits in slab table cell base[col] + slab - smin[col]; entries are sorted by it
-        slot = np.repeat(self.base[used] - self.smin[used] - used * ns, tail - head + 1) + cell_id
+        slot = np.repeat(self.base[used] - self.smin[used] - used.astype(np.int64) * ns, tail - head + 1)
+        slot += cell_id
         del cell_id
         # one extra end entry: an empty column at the very end still indexes in range
         count = np.bincount(slot, minlength=int(width.sum()) + 1)
