@@ -75,3 +75,4 @@ api:
   public_reads: false   # true lets anyone who can reach the port read status (GET) without the token
   max_upload: 64        # MiB, largest mesh accepted by PUT /api/mesh
   state_dir: /var/lib/sublayer  # directory for the token and uploaded meshes; the API never touches files outside it
+  max_share: 0.03       # fraction of the daemon's loop time that status/metrics/config/dashboard requests may take under load; beyond it they wait (the printer comes first)

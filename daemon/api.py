@@ -11,6 +11,7 @@ name reduced to `[A-Za-z0-9._-]`. See daemon/openapi.yaml for the contract.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import copy
 import json
 import logging
@@ -18,6 +19,7 @@ import math
 import os
 import re
 import secrets
+import time
 from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping, Optional
@@ -33,7 +35,10 @@ from .api_metrics import render_metrics
 log = logging.getLogger("sublayer.api")
 
 DEFAULTS = {"bind": "127.0.0.1", "port": 8765, "token": "", "public_reads": False,
-            "max_upload": 64, "state_dir": "/var/lib/sublayer"}
+            "max_upload": 64, "state_dir": "/var/lib/sublayer", "max_share": 0.03}
+# Cheap, frequent reads whose total loop time is kept to api.max_share (LoopBudget). Uploads,
+# job actions, layer geometry (already off the loop) and the long-lived WebSocket are not.
+BUDGETED = ("/api/status", "/metrics", "/api/config", "/api/openapi.yaml", "/")
 MESH_EXTS = ("stl", "obj", "ply", "3mf")
 # Content types a mesh may arrive with when the name carries no extension.
 CONTENT_TYPES = {
@@ -57,6 +62,7 @@ HUB = web.AppKey("hub", EventHub)
 STATIC = web.AppKey("static", dict)
 MESH_LOCK = web.AppKey("mesh_lock", asyncio.Lock)
 LAYER_CACHE = web.AppKey("layer_cache", dict)
+BUDGET = web.AppKey("budget", object)
 
 
 class ApiStartError(SublayerError):
@@ -155,6 +161,52 @@ def _write_atomic(directory: Path, name: str, data: bytes) -> Path:
 
 
 # ---------------------------------------------------------------- middleware
+
+class LoopBudget:
+    """Keeps the time budgeted handlers spend on the daemon's loop to `share` of wall time.
+
+    The serial path shares this loop, and a ping-pong host waits a loop turn per line: ten
+    clients polling flat out would cut host->printer throughput by ~90%. Budgeted requests run
+    one at a time; their time is a debt that drains at `share` seconds per second, and once the
+    debt passes `burst` the next request waits. Under abuse, scripts get slower answers; the
+    printer keeps its pace. A few requests a second never wait.
+    """
+
+    def __init__(self, share: float, burst: float = 0.02) -> None:
+        self.share, self.burst = max(1e-3, float(share)), burst
+        self.debt = 0.0
+        self.last = time.monotonic()
+        self.lock = asyncio.Lock()
+        self.waited = 0.0
+
+    def _drain(self) -> None:
+        now = time.monotonic()
+        self.debt = max(0.0, self.debt - (now - self.last) * self.share)
+        self.last = now
+
+    @contextlib.asynccontextmanager
+    async def use(self):
+        async with self.lock:
+            self._drain()
+            if self.debt > self.burst:
+                pause = (self.debt - self.burst) / self.share
+                self.waited += pause
+                await asyncio.sleep(pause)
+                self._drain()
+            t0 = time.perf_counter()
+            try:
+                yield
+            finally:
+                self.debt += time.perf_counter() - t0
+
+
+@web.middleware
+async def budget_middleware(request: web.Request, handler):
+    if request.path in BUDGETED or request.path.startswith("/static/"):
+        async with request.app[BUDGET].use():
+            return await handler(request)
+    return await handler(request)
+
 
 def _needs_token(request: web.Request, public_reads: bool) -> bool:
     path = request.path
@@ -386,7 +438,7 @@ def make_app(daemon: Any, config: Optional[Mapping] = None) -> web.Application:
     Resolves the token now (creating the state dir and token file if needed) so a bad
     api.state_dir fails at start, not on the first request."""
     settings = api_settings(config if config is not None else daemon.config)
-    app = web.Application(middlewares=[headers_middleware, error_middleware, auth_middleware],
+    app = web.Application(middlewares=[budget_middleware, headers_middleware, error_middleware, auth_middleware],
                           client_max_size=MAX_JSON_BODY)
     app[DAEMON] = daemon
     app[SETTINGS] = settings
@@ -395,6 +447,7 @@ def make_app(daemon: Any, config: Optional[Mapping] = None) -> web.Application:
     app[STATIC] = _static_table()
     app[MESH_LOCK] = asyncio.Lock()
     app[LAYER_CACHE] = {}
+    app[BUDGET] = LoopBudget(float(settings["max_share"]))
     app[HUB] = EventHub(daemon, dumps=dumps)
 
     app.router.add_get("/", get_index)

@@ -519,3 +519,24 @@ async def test_start_api_binds_loopback_and_reports_busy_port(tmp_path):
             await start_api(StandInDaemon(busy), busy)
     finally:
         await runner.cleanup()
+
+
+async def test_loop_budget_holds_back_a_flood_of_reads(make_client):
+    c, _ = await make_client(max_share=0.01)
+    budget = c.app[api_mod.BUDGET]
+    for _ in range(3):                       # a few requests never wait
+        assert (await c.get("/api/status", headers=AUTH)).status == 200
+    assert budget.waited == 0
+    budget.debt = budget.burst + 0.002        # as after a burst of requests: ~0.2 s to drain
+    results = await asyncio.gather(*(c.get("/api/status", headers=AUTH) for _ in range(5)))
+    assert [r.status for r in results] == [200] * 5
+    assert budget.waited > 0
+    # state-changing requests are never held back by the read budget
+    waited = budget.waited
+    assert (await c.post("/api/job", json={"action": "pause"}, headers=AUTH)).status == 200
+    assert budget.waited == waited
+
+
+def test_max_share_is_a_documented_key():
+    from sublayer.core.config import defaults
+    assert defaults()["api"]["max_share"] == api_mod.DEFAULTS["max_share"]

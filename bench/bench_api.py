@@ -1,0 +1,208 @@
+"""API benchmark: status latency and WebSocket fan-out under load, and what that load costs the
+host -> printer stream.
+
+Four processes on real ptys, as in production: the instant-ok printer and the ping-pong host of
+bench_daemon.py, the daemon with its API, and a load process with 10 WebSocket clients (the
+dashboards) firing 1,000 GET /api/status from 10 concurrent connections. Each trial streams the
+job without pause; the host's rate while the load runs is compared with its rate in the quiet
+seconds just before and after, so drift of the shared machine cancels out. A control trial
+with nothing in the window shows the measurement's own noise.
+
+    .venv/bin/python bench/bench_api.py [--trials 3] [--max-share 0.03]
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import multiprocessing as mp
+import os
+import socket
+import statistics
+import sys
+import tempfile
+import threading
+import time
+from typing import Callable
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+from bench_daemon import Host, daemon_config, job, numbered, start_printer  # noqa: E402
+
+TOKEN = "bench-token"
+CLIENTS = 10
+REQUESTS = 1000
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run_daemon_with_api(cfg: dict, ready) -> None:
+    from sublayer.daemon.api import start_api
+    from sublayer.daemon.service import Daemon
+
+    async def main() -> None:
+        d = Daemon(cfg)
+        await d.start()
+        await start_api(d, cfg)
+        while d.printer.state != "operational":
+            await asyncio.sleep(0.01)
+        ready.set()
+        await asyncio.Event().wait()
+
+    asyncio.run(main())
+
+
+def run_load(port: int, go, done_q, n_ws: int, n_requests: int) -> None:
+    """n_ws WebSocket clients (dashboards) and n_requests GET /api/status over 10 connections."""
+    import aiohttp
+
+    async def main() -> None:
+        base = f"http://127.0.0.1:{port}"
+        headers = {"X-Api-Key": TOKEN}
+        counts = [0] * max(n_ws, 1)
+        await asyncio.get_running_loop().run_in_executor(None, go.wait)
+        t_go = time.monotonic()
+        latencies: list[float] = []
+        async with aiohttp.ClientSession(headers=headers) as session:
+            sockets = [await session.ws_connect(f"{base}/api/events") for _ in range(n_ws)]
+
+            async def read(i: int, ws) -> None:
+                async for _ in ws:
+                    counts[i] += 1
+
+            readers = [asyncio.ensure_future(read(i, ws)) for i, ws in enumerate(sockets)]
+            t_ws0 = time.monotonic()
+
+            async def worker() -> None:
+                async with aiohttp.ClientSession(headers=headers) as own:
+                    for _ in range(n_requests // CLIENTS):
+                        t = time.perf_counter()
+                        async with own.get(f"{base}/api/status") as r:
+                            await r.read()
+                            assert r.status == 200, r.status
+                        latencies.append(time.perf_counter() - t)
+
+            if n_requests:
+                await asyncio.gather(*(worker() for _ in range(CLIENTS)))
+            else:                       # dashboards only, or nothing (the control)
+                await asyncio.sleep(4.0)
+            t1 = time.monotonic()
+            ws_rate = sum(counts) / max(n_ws, 1) / (t1 - t_ws0) if n_ws else 0.0
+            for ws in sockets:
+                await ws.close()
+            for r in readers:
+                r.cancel()
+        done_q.put({"t0": t_go, "t1": t1, "lat": latencies, "ws_msgs_per_client_s": ws_rate})
+
+    asyncio.run(main())
+
+
+def stream(link: str, lines: list[str], done: Callable[[], bool]) -> list[float]:
+    """Ping-pong the job (repeated) until done(); the monotonic time of every ok."""
+    host = Host(link)
+    try:
+        os.write(host.fd, numbered(0, "M110 N0"))
+        host.wait_ok()
+        stamps: list[float] = []
+        n = 0
+        while not done():
+            for cmd in lines[:500]:
+                n += 1
+                os.write(host.fd, numbered(n, cmd))
+                host.wait_ok()
+                stamps.append(time.monotonic())
+            lines = lines[500:] + lines[:500]
+        return stamps
+    finally:
+        host.close()
+
+
+def rate(stamps: list[float], t0: float, t1: float) -> float:
+    return sum(1 for t in stamps if t0 <= t <= t1) / (t1 - t0)
+
+
+def pct(values: list[float], q: float) -> float:
+    values = sorted(values)
+    return values[min(len(values) - 1, int(round(q * (len(values) - 1))))]
+
+
+def trial(port: int, link: str, lines: list[str], quiet: float, n_ws: int, n_requests: int) -> dict:
+    """One stream: quiet, load, quiet. The load window is compared with the quiet windows on
+    either side of it, so drift of the shared machine cancels out."""
+    go, q = mp.Event(), mp.Queue()
+    load = mp.Process(target=run_load, args=(port, go, q, n_ws, n_requests), daemon=True)
+    load.start()
+    time.sleep(1.0)                                    # its imports are done
+    threading.Timer(quiet, go.set).start()
+    box: dict = {}
+
+    def finished() -> bool:
+        if "r" not in box and not q.empty():
+            box["r"] = q.get()
+        return "r" in box and time.monotonic() > box["r"]["t1"] + quiet
+
+    stamps = stream(link, lines, finished)
+    load.join(10)
+    r = box["r"]
+    calm = (rate(stamps, r["t0"] - quiet, r["t0"]) + rate(stamps, r["t1"], r["t1"] + quiet)) / 2
+    return {**r, "quiet": calm, "loaded": rate(stamps, r["t0"], r["t1"])}
+
+
+SCENARIOS = [("control: nothing in the window", 0, 0),
+             (f"{CLIENTS} WebSocket clients", CLIENTS, 0),
+             (f"{CLIENTS} WebSockets + {REQUESTS} GET /api/status", CLIENTS, REQUESTS)]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--trials", type=int, default=3)
+    ap.add_argument("--quiet", type=float, default=3.0, help="s of stream without load before and after it")
+    ap.add_argument("--max-share", type=float, default=None, help="api.max_share (default: the API's)")
+    args = ap.parse_args()
+    lines = job(20000)
+    results: dict[str, list[dict]] = {name: [] for name, _, _ in SCENARIOS}
+    with tempfile.TemporaryDirectory() as tmp:
+        printer, _ = start_printer(tmp)
+        port = free_port()
+        api = {"bind": "127.0.0.1", "port": port, "token": TOKEN, "state_dir": os.path.join(tmp, "state")}
+        if args.max_share is not None:
+            api["max_share"] = args.max_share
+        cfg = daemon_config(tmp, api=api)
+        ready = mp.Event()
+        daemon = mp.Process(target=run_daemon_with_api, args=(cfg, ready), daemon=True)
+        daemon.start()
+        if not ready.wait(60):
+            raise RuntimeError("daemon did not come up")
+        for _ in range(args.trials):
+            for name, n_ws, n_req in SCENARIOS:
+                results[name].append(trial(port, cfg["host"]["link"], lines, args.quiet, n_ws, n_req))
+        daemon.terminate()
+        printer.terminate()
+
+    share = args.max_share if args.max_share is not None else "default"
+    print(f"API load vs host->printer throughput: daemon in pass-through with its API (api.max_share "
+          f"{share}), ping-pong host, instant-ok printer; {args.trials} trials, median of ratios "
+          f"load window / quiet windows around it (target drop < 5%)")
+    for name, _, n_req in SCENARIOS:
+        rs = results[name]
+        ratios = [r["loaded"] / r["quiet"] for r in rs]
+        ratio = statistics.median(ratios)
+        each = ", ".join(f"{x:.2f}" for x in ratios)
+        print(f"  {name:44s} {statistics.median(r['quiet'] for r in rs):6.0f} -> "
+              f"{statistics.median(r['loaded'] for r in rs):6.0f} lines/s   ratio {ratio:.3f}  "
+              f"drop {100 * (1 - ratio):5.1f}%   (trials: {each})")
+        if n_req:
+            lat = [x for r in rs for x in r["lat"]]
+            print(f"  {'':44s} status latency p50 {pct(lat, 0.5) * 1000:.1f} ms, p99 {pct(lat, 0.99) * 1000:.1f} ms, "
+                  f"max {max(lat) * 1000:.1f} ms; {statistics.median(r['t1'] - r['t0'] for r in rs):.1f} s per "
+                  f"{REQUESTS} requests")
+        if rs[0]["ws_msgs_per_client_s"]:
+            print(f"  {'':44s} WebSocket messages {statistics.median(r['ws_msgs_per_client_s'] for r in rs):.1f} "
+                  f"per client per s (status coalesced to <= 4/s)")
+
+
+if __name__ == "__main__":
+    main()
