@@ -4,8 +4,9 @@
 `evaluate_files` is the explicit load-and-write helper the CLI and `make demo` call.
 
 Every file is judged against the same placed mesh and the same sample points: the mesh is
-placed once, from the first file (auto placement centres it on that file's extrusion), so a
-file printed in the wrong place shows a larger error instead of being re-centred onto it.
+placed once, from the first file that fits it (auto placement centres it on that file's
+extrusion), so a file printed in the wrong place shows a larger error instead of being
+re-centred onto it.
 """
 from __future__ import annotations
 
@@ -67,7 +68,7 @@ def _interference(program: Program, config: dict) -> tuple[int | None, int | Non
 
 
 def evaluate_program(program: Program, mesh_bounds: np.ndarray, samples: surface_error.Samples,
-                     config: dict) -> FileResult:
+                     config: dict, interference: bool = True) -> FileResult:
     """Figures for one program against already placed mesh samples."""
     t0 = time.perf_counter()
     ev = config["evaluate"]
@@ -78,7 +79,7 @@ def evaluate_program(program: Program, mesh_bounds: np.ndarray, samples: surface
     hf = surface.printed_surface(program, lo[:2] - margin, hi[:2] + margin, width, float(ev["grid"]))
     err = surface_error.surface_error(samples, hf, reach=float(ev["reach"]))
     est = printtime.estimate(program, printtime.Limits.from_config(config))
-    ploughs, drags, note = _interference(program, config)
+    ploughs, drags, note = _interference(program, config) if interference else (None, None, None)
     warnings = list(program.warnings) + ([note] if note else [])
     # the slicer's layer markers when it wrote them: an anti-aliased file's extrusion Z varies
     # within a layer, so counting Z changes would count every raised run as a layer
@@ -88,12 +89,39 @@ def evaluate_program(program: Program, mesh_bounds: np.ndarray, samples: surface
                       err, hf, width, time.perf_counter() - t0, warnings)
 
 
+def _layers_for_fit(program: Program) -> layers_mod.Layers:
+    """Layers for the mesh fit check. An anti-aliased file's extrusion Z varies inside a layer,
+    which layers.split reads as hundreds of thin layers; the slicer's layer markers, when the
+    file has them, give the real ones (at the median Z of their extrusion)."""
+    lay = layers_mod.split(program)
+    marks = np.asarray(program.layer_marks, np.int64)
+    if len(marks) < 2 or len(lay) <= 2 * len(marks):
+        return lay
+    n = len(program)
+    start = np.concatenate([[0], marks[1:]])
+    stop = np.concatenate([marks[1:], [n]])
+    ext = program.extruding
+    z = np.full(len(start), np.nan)
+    counts = np.zeros(len(start), np.int64)
+    for k, (a, b) in enumerate(zip(start, stop)):
+        e = np.nonzero(ext[a:b])[0]
+        counts[k] = len(e)
+        if len(e):
+            z[k] = float(np.median(program.xyz[a + e, 2]))
+    keep = counts > 0
+    start, stop, z, counts = start[keep], stop[keep], z[keep], counts[keep]
+    h = np.diff(np.concatenate([[0.0], z]))
+    h[h <= layers_mod.Z_EPS] = np.nan
+    return layers_mod.Layers(start, stop, z, h, counts, False)
+
+
 @dataclass
 class Evaluation:
     mesh_name: str
     samples: surface_error.Samples
     files: list[FileResult]
     placement: dict
+    top: surface.HeightField | None = None     # the model's topmost surface, for top-view maps
 
     def summary(self) -> dict:
         first = self.files[0].time if self.files else None
@@ -104,7 +132,7 @@ class Evaluation:
 
 
 def evaluate_programs(mesh, programs: list[Program], config: dict, transform: str = "auto",
-                      backend: str = "auto") -> Evaluation:
+                      backend: str = "auto", interference: bool = True) -> Evaluation:
     """Place `mesh` (core.mesh.Mesh) once from the first program, sample it, judge every program."""
     from . import mesh as mesh_mod
     from .pipeline import params_for, place_for
@@ -112,10 +140,19 @@ def evaluate_programs(mesh, programs: list[Program], config: dict, transform: st
     if not programs:
         raise SublayerError("evaluate: no G-code files given")
     mode, _ = mesh_mod.parse_transform(transform)
-    first = programs[0]
     if mode in ("auto", "explicit"):
-        placed = place_for(first, layers_mod.split(first), mesh, transform,
-                           params_for(first, config), first.name)
+        # Place from the first file that fits (all files of one comparison come from the same
+        # slicer job) and report the first file's error if none does.
+        placed, first_error = None, None
+        for prog in programs:
+            try:
+                placed = place_for(prog, _layers_for_fit(prog), mesh, transform,
+                                   params_for(prog, config), prog.name)
+                break
+            except SublayerError as exc:
+                first_error = first_error or exc
+        if placed is None:
+            raise first_error
     else:
         placed = mesh_mod.place(mesh, mode)
     ev = config["evaluate"]
@@ -123,9 +160,11 @@ def evaluate_programs(mesh, programs: list[Program], config: dict, transform: st
     samples = surface_error.sample_surface(placed.vertices, placed.faces, int(ev["samples"]),
                                            int(ev["seed"]), caster)
     bounds = placed.bounds()
-    results = [evaluate_program(p, bounds, samples, config) for p in programs]
+    results = [evaluate_program(p, bounds, samples, config, interference) for p in programs]
+    pad = np.array([1.0, 1.0, 0.0])
+    top = surface_error.mesh_top(caster, bounds[0] - pad, bounds[1] + pad)
     return Evaluation(mesh.name, samples, results,
-                      {"mode": placed.mode, "offset": [float(v) for v in placed.offset]})
+                      {"mode": placed.mode, "offset": [float(v) for v in placed.offset]}, top)
 
 
 def load_program(path: str) -> Program:
@@ -134,8 +173,12 @@ def load_program(path: str) -> Program:
 
 
 def evaluate_files(mesh_path: str, gcode_paths: list[str], report_dir: str | None,
-                   config: dict | None = None, transform: str = "auto", backend: str = "auto") -> dict:
+                   config: dict | None = None, transform: str = "auto", backend: str = "auto",
+                   interference: bool = True) -> dict:
     """Evaluate G-code files against their mesh and (report_dir given) write the HTML report.
+
+    interference=False skips the plough/drag check (core.interference), the slowest part on
+    large jobs; the table then shows "-" for ploughs and drags.
 
     Returns Evaluation.summary() plus "report" (path of index.html, or None) and "table"
     (the side-by-side text table). Bad input raises SublayerError with a one-line message.
@@ -143,11 +186,15 @@ def evaluate_files(mesh_path: str, gcode_paths: list[str], report_dir: str | Non
     from . import mesh as mesh_mod
     from .report import text_table, write_report
     cfg = config if config is not None else defaults()
+    t0 = time.perf_counter()
     mesh, mesh_warnings = mesh_mod.load_mesh(mesh_path)
     programs = [load_program(p) for p in gcode_paths]
-    ev = evaluate_programs(mesh, programs, cfg, transform, backend)
+    t1 = time.perf_counter()
+    ev = evaluate_programs(mesh, programs, cfg, transform, backend, interference)
+    t2 = time.perf_counter()
     out = ev.summary()
     out["warnings"] = list(mesh_warnings)
     out["report"] = write_report(report_dir, ev, cfg) if report_dir else None
     out["table"] = text_table(out)
+    out["seconds"] = {"load": t1 - t0, "evaluate": t2 - t1, "report": time.perf_counter() - t2}
     return out

@@ -1,10 +1,10 @@
 """The comparison report: a side-by-side text table, PNG error maps and a self-contained HTML page.
 
-Maps colour each visible mesh sample by its distance to the printed surface along the normal
-(|normal error|, see core.surface_error), on one fixed scale 0..evaluate.max_error mm for every
-file so that files can be compared by eye; samples the printed-surface model cannot judge
-(undersides, hidden faces) are drawn light grey. Top view: seen from above. Side view: seen
-from the front (-Y), nearer samples drawn over farther ones.
+Two maps per file, on one fixed scale 0..evaluate.max_error mm for every file so that files
+can be compared by eye. Top view: a dense grid, |printed top - model's topmost surface| at each
+XY (grey: model there, no bead). Side view: from the front (-Y), every mesh sample coloured by
+its distance to the printed surface along the normal (core.surface_error), nearer samples over
+farther ones; samples the printed-surface model cannot judge (undersides, hidden faces) grey.
 
 The page has no external resources: inline CSS, images as files next to it (relative links).
 Rendering uses matplotlib's Agg canvas directly (no pyplot), so it is safe in worker threads.
@@ -85,45 +85,73 @@ def text_table(summary: dict, width: int = 22) -> str:
     return "\n".join(out)
 
 
-def error_maps(errors, max_error: float, title: str) -> tuple[bytes, bytes]:
-    """(top view PNG, side view PNG) of one file's sample errors on the fixed colour scale."""
+def _figure():
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
+    fig = Figure(figsize=(6.4, 4.8), dpi=100)
+    FigureCanvasAgg(fig)
+    fig.subplots_adjust(left=0.1, right=0.98, bottom=0.1, top=0.93)
+    return fig, fig.add_subplot(1, 1, 1)
+
+
+def _png(fig, sc, label: str) -> bytes:
+    cb = fig.colorbar(sc, ax=fig.axes[0], shrink=0.85)
+    cb.set_label(label)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    return buf.getvalue()
+
+
+def top_map(top, hf, max_error: float, title: str) -> bytes:
+    """Dense top view: |printed top - model top| on a grid (the model's topmost surface seen
+    from above); grey where the model is but no bead covers it."""
+    nx, ny = top.z.shape
+    cx = top.origin[0] + (np.arange(nx) + 0.5) * top.cell
+    cy = top.origin[1] + (np.arange(ny) + 0.5) * top.cell
+    xy = np.stack(np.meshgrid(cx, cy, indexing="ij"), -1).reshape(-1, 2)
+    printed = hf.at(xy).reshape(nx, ny)
+    model = np.isfinite(top.z)
+    both = model & np.isfinite(printed)
+    err = np.where(both, np.abs(printed - np.where(model, top.z, 0.0)), np.nan)
+    fig, ax = _figure()
+    extent = (top.origin[0], top.origin[0] + nx * top.cell, top.origin[1], top.origin[1] + ny * top.cell)
+    bare = np.where(model & ~both, 1.0, np.nan)
+    ax.imshow(bare.T, origin="lower", extent=extent, cmap="Greys", vmin=0, vmax=4, interpolation="nearest")
+    im = ax.imshow(np.minimum(err, max_error).T, origin="lower", extent=extent, cmap="viridis",
+                   vmin=0.0, vmax=max_error, interpolation="nearest")
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("y (mm)")
+    ax.set_title(f"{title}: top view", fontsize=10)
+    return _png(fig, im, "vertical distance to printed surface (mm)")
+
+
+def side_map(errors, max_error: float, title: str) -> bytes:
+    """Side view from the front (-Y): every sample, nearer ones drawn over farther ones,
+    coloured by |normal error|; grey where the model cannot be judged (undersides, hidden)."""
     s = errors.samples
     e = np.abs(errors.normal)
     judged = s.visible & np.isfinite(e)
-    pts = s.points
-    out = []
-    for view in ("top", "side"):
-        fig = Figure(figsize=(6.4, 4.8), dpi=100)
-        FigureCanvasAgg(fig)
-        fig.subplots_adjust(left=0.1, right=0.98, bottom=0.1, top=0.93)
-        ax = fig.add_subplot(1, 1, 1)
-        if view == "top":
-            u, v, depth = pts[:, 0], pts[:, 1], pts[:, 2]       # higher drawn last
-            ax.set_xlabel("x (mm)")
-            ax.set_ylabel("y (mm)")
-        else:
-            u, v, depth = pts[:, 0], pts[:, 2], -pts[:, 1]      # nearer (smaller y) drawn last
-            ax.set_xlabel("x (mm)")
-            ax.set_ylabel("z (mm)")
-        size = max(1.0, min(8.0, 6000.0 / max(1, len(pts))))
-        grey = ~judged
-        if grey.any():
-            ax.scatter(u[grey], v[grey], s=size, c="#d0d0d0", linewidths=0, rasterized=True)
-        order = np.nonzero(judged)[0]
-        order = order[np.argsort(depth[order], kind="stable")]
-        sc = ax.scatter(u[order], v[order], c=np.minimum(e[order], max_error), s=size, cmap="viridis",
-                        vmin=0.0, vmax=max_error, linewidths=0, rasterized=True)
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.set_title(f"{title}: {view} view", fontsize=10)
-        cb = fig.colorbar(sc, ax=ax, shrink=0.85)
-        cb.set_label("distance to printed surface along the normal (mm)")
-        buf = io.BytesIO()
-        fig.savefig(buf, format="png")
-        out.append(buf.getvalue())
-    return out[0], out[1]
+    u, v, depth = s.points[:, 0], s.points[:, 2], -s.points[:, 1]
+    fig, ax = _figure()
+    size = float(np.clip(60000.0 / max(1, len(u)), 1.0, 12.0))
+    order = np.argsort(depth, kind="stable")
+    colours = np.where(judged, np.minimum(np.nan_to_num(e), max_error), np.nan)[order]
+    from matplotlib import colormaps
+    cmap = colormaps["viridis"].with_extremes(bad="#d0d0d0")
+    sc = ax.scatter(u[order], v[order], c=colours, s=size, cmap=cmap, vmin=0.0, vmax=max_error,
+                    linewidths=0, plotnonfinite=True)
+    ax.set_aspect("equal", adjustable="box")
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("z (mm)")
+    ax.set_title(f"{title}: side view", fontsize=10)
+    return _png(fig, sc, "distance to printed surface along the normal (mm)")
+
+
+def error_maps(evaluation, index: int, max_error: float) -> tuple[bytes, bytes]:
+    """(top view PNG, side view PNG) of one file on the fixed colour scale."""
+    f = evaluation.files[index]
+    return top_map(evaluation.top, f.heightfield, max_error, f.name), side_map(f.errors, max_error, f.name)
 
 
 def _slug(name: str, used: set) -> str:
@@ -178,9 +206,9 @@ def write_report(report_dir: str, evaluation, config: dict) -> str:
     summary = evaluation.summary()
     used: set = set()
     images = []
-    for f in evaluation.files:
+    for k, f in enumerate(evaluation.files):
         slug = _slug(f.name, used)
-        top, side = error_maps(f.errors, max_error, f.name)
+        top, side = error_maps(evaluation, k, max_error)
         names = (f"{slug}_top.png", f"{slug}_side.png")
         for fname, data in zip(names, (top, side)):
             with open(os.path.join(report_dir, fname), "wb") as fh:
@@ -193,7 +221,8 @@ def write_report(report_dir: str, evaluation, config: dict) -> str:
 
 
 def evaluate_files(mesh_path: str, gcode_paths: list[str], report_dir: str | None,
-                   config: dict | None = None, transform: str = "auto", backend: str = "auto") -> dict:
+                   config: dict | None = None, transform: str = "auto", backend: str = "auto",
+                   interference: bool = True) -> dict:
     """Same as core.evaluate.evaluate_files (kept here so `make demo` can import it from either)."""
     from .evaluate import evaluate_files as run
-    return run(mesh_path, gcode_paths, report_dir, config, transform, backend)
+    return run(mesh_path, gcode_paths, report_dir, config, transform, backend, interference)

@@ -96,6 +96,22 @@ def _covered_above(pts: np.ndarray, nrm: np.ndarray, caster) -> np.ndarray:
     return hit
 
 
+def mesh_top(caster, lo: np.ndarray, hi: np.ndarray, max_cells: int = 500) -> HeightField:
+    """The model's topmost surface on a grid over [lo, hi] (for dense top-view maps): a ray
+    down from above the model at each cell centre; EMPTY where it misses."""
+    lo = np.asarray(lo, float)
+    hi = np.asarray(hi, float)
+    cell = float(max(hi[0] - lo[0], hi[1] - lo[1]) / max_cells)
+    nx, ny = np.maximum(1, np.ceil((hi[:2] - lo[:2]) / cell)).astype(np.int64)
+    cx = lo[0] + (np.arange(nx) + 0.5) * cell
+    cy = lo[1] + (np.arange(ny) + 0.5) * cell
+    xy = np.stack(np.meshgrid(cx, cy, indexing="ij"), -1).reshape(-1, 2)
+    z0 = float(hi[2]) + 1.0
+    dz, _, hit = caster.nearest(xy, np.full(len(xy), z0), -(z0 - float(lo[2]) + 1.0), 0.0)
+    z = np.where(hit, z0 + np.nan_to_num(dz), EMPTY)
+    return HeightField(lo[:2].copy(), cell, z.reshape(nx, ny))
+
+
 @dataclass
 class Errors:
     vertical: np.ndarray   # (n,) signed mm, nan where not measured

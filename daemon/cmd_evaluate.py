@@ -19,6 +19,8 @@ def register(sub) -> None:
                         "(mesh already in bed coordinates), or X,Y,Z offset in mm")
     p.add_argument("--backend", default="auto", choices=["auto", "numpy", "embree"], help="ray casting backend")
     p.add_argument("--json", metavar="FILE", help="write the figures as JSON to FILE")
+    p.add_argument("--no-interference", action="store_true",
+                   help="skip the plough/drag check (the slowest part on large jobs)")
     add_common(p)
     p.set_defaults(func=run)
 
@@ -31,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
         cfg["nozzle"]["width"] = float(args.nozzle_width)
     t0 = time.perf_counter()
     res = evaluate_files(args.mesh, args.gcode, args.report, cfg, transform=args.transform,
-                         backend=args.backend)
+                         backend=args.backend, interference=not args.no_interference)
     for w in res.get("warnings", []) + [w for f in res["files"] for w in f["warnings"]]:
         print(f"sublayer: warning: {w}", file=sys.stderr)
     print(res["table"])
