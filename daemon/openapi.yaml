@@ -13,6 +13,10 @@ info:
     headers on a WebSocket, so `/api/events` also accepts the token as the `token` query parameter.
 
     Errors are JSON: `{"error": "<code>", "message": "<one line>"}` with a 4xx status.
+
+    The API shares the daemon's event loop with the serial path. Under a flood of reads
+    (status, metrics, config, dashboard files) those are answered one at a time and delayed
+    once they take more than `api.max_share` of the loop's time: the printer comes first.
 servers:
   - url: http://127.0.0.1:8765
 security:
@@ -242,6 +246,7 @@ components:
         name: {type: string}
         transform: {type: string}
         bytes: {type: integer}
+        stored: {type: string, description: "where the file is kept, relative to api.state_dir"}
       additionalProperties: true
     Temperature:
       type: object
