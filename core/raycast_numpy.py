@@ -19,8 +19,9 @@ MAX_ENTRIES = 8_000_000
 MAX_COLUMNS = 2_000_000
 # XY cell size as a fraction of the median triangle's XY extent (tuned on kitten and Benchy).
 CELL_FACTOR = 0.5
-# z slab height (mm): a layer's window (~0.6 mm) then spans one or two slabs.
-SLAB = 1.0
+# z slab height (mm): a layer's window (~0.6 mm) spans one or two slabs. 1 mm and 2 mm query
+# equally fast on kitten and Benchy; 2 mm stores fewer entries (42 vs 48 MB on Benchy).
+SLAB = 2.0
 
 
 class TriangleTable:
