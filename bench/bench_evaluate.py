@@ -105,7 +105,7 @@ def kitten(tmp: str) -> list[str]:
     f0, f1 = res["files"]
     lines.append(f"- kitten60 h0.3: anti-aliased/flat time {f1['time'] / f0['time']:.3f}; 5-15 deg error "
                  f"{f0['bands']['5-15']['vertical']['mean']:.3f} -> {f1['bands']['5-15']['vertical']['mean']:.3f} mm; "
-                 f"< 15 deg all top {f0['bands']['top']['vertical']['mean']:.3f} -> {f1['bands']['top']['vertical']['mean']:.3f} mm; "
+                 f"all top-facing {f0['bands']['top']['vertical']['mean']:.3f} -> {f1['bands']['top']['vertical']['mean']:.3f} mm; "
                  f"process {t_proc:.2f} s")
     return lines
 
