@@ -68,12 +68,15 @@ def _interference(program: Program, config: dict) -> tuple[int | None, int | Non
 
 
 def evaluate_program(program: Program, mesh_bounds: np.ndarray, samples: surface_error.Samples,
-                     config: dict, interference: bool = True) -> FileResult:
-    """Figures for one program against already placed mesh samples."""
+                     config: dict, interference: bool = True, width: float | None = None) -> FileResult:
+    """Figures for one program against already placed mesh samples. width: bead width in mm
+    (None: the file's header, else config nozzle.width)."""
     t0 = time.perf_counter()
     ev = config["evaluate"]
+    if not float(ev["reach"]) > 0:
+        raise SublayerError(f"evaluate.reach: must be > 0 mm, got {ev['reach']!r}")
     lay = layers_mod.split(program)
-    width = surface.bead_width(program, config["nozzle"]["width"])
+    width = float(width) if width else surface.bead_width(program, config["nozzle"]["width"])
     lo, hi = np.asarray(mesh_bounds[0], float), np.asarray(mesh_bounds[1], float)
     margin = width + float(ev["reach"])
     hf = surface.printed_surface(program, lo[:2] - margin, hi[:2] + margin, width, float(ev["grid"]))
@@ -125,14 +128,26 @@ class Evaluation:
 
     def summary(self) -> dict:
         first = self.files[0].time if self.files else None
-        return {"mesh": self.mesh_name, "placement": self.placement,
+        return _no_nan({"mesh": self.mesh_name, "placement": self.placement,
                 "samples": int(len(self.samples)), "visible": int(self.samples.visible.sum()),
                 "area": self.samples.area,
-                "files": [f.summary(first) for f in self.files]}
+                "files": [f.summary(first) for f in self.files]})
+
+
+def _no_nan(v):
+    """NaN (a band with no samples) becomes None, so the summary is strict JSON."""
+    if isinstance(v, float):
+        return None if v != v else v
+    if isinstance(v, dict):
+        return {k: _no_nan(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_no_nan(x) for x in v]
+    return v
 
 
 def evaluate_programs(mesh, programs: list[Program], config: dict, transform: str = "auto",
-                      backend: str = "auto", interference: bool = True) -> Evaluation:
+                      backend: str = "auto", interference: bool = True,
+                      width: float | None = None) -> Evaluation:
     """Place `mesh` (core.mesh.Mesh) once from the first program, sample it, judge every program."""
     from . import mesh as mesh_mod
     from .pipeline import params_for, place_for
@@ -160,7 +175,7 @@ def evaluate_programs(mesh, programs: list[Program], config: dict, transform: st
     samples = surface_error.sample_surface(placed.vertices, placed.faces, int(ev["samples"]),
                                            int(ev["seed"]), caster)
     bounds = placed.bounds()
-    results = [evaluate_program(p, bounds, samples, config, interference) for p in programs]
+    results = [evaluate_program(p, bounds, samples, config, interference, width) for p in programs]
     pad = np.array([1.0, 1.0, 0.0])
     top = surface_error.mesh_top(caster, bounds[0] - pad, bounds[1] + pad)
     return Evaluation(mesh.name, samples, results,
@@ -174,7 +189,7 @@ def load_program(path: str) -> Program:
 
 def evaluate_files(mesh_path: str, gcode_paths: list[str], report_dir: str | None,
                    config: dict | None = None, transform: str = "auto", backend: str = "auto",
-                   interference: bool = True) -> dict:
+                   interference: bool = True, width: float | None = None) -> dict:
     """Evaluate G-code files against their mesh and (report_dir given) write the HTML report.
 
     interference=False skips the plough/drag check (core.interference), the slowest part on
@@ -190,7 +205,7 @@ def evaluate_files(mesh_path: str, gcode_paths: list[str], report_dir: str | Non
     mesh, mesh_warnings = mesh_mod.load_mesh(mesh_path)
     programs = [load_program(p) for p in gcode_paths]
     t1 = time.perf_counter()
-    ev = evaluate_programs(mesh, programs, cfg, transform, backend, interference)
+    ev = evaluate_programs(mesh, programs, cfg, transform, backend, interference, width)
     t2 = time.perf_counter()
     out = ev.summary()
     out["warnings"] = list(mesh_warnings)

@@ -29,11 +29,10 @@ def run(args: argparse.Namespace) -> int:
     from sublayer.core.evaluate import evaluate_files
 
     cfg = load_config(args)
-    if args.nozzle_width:
-        cfg["nozzle"]["width"] = float(args.nozzle_width)
     t0 = time.perf_counter()
     res = evaluate_files(args.mesh, args.gcode, args.report, cfg, transform=args.transform,
-                         backend=args.backend, interference=not args.no_interference)
+                         backend=args.backend, interference=not args.no_interference,
+                         width=args.nozzle_width)
     for w in res.get("warnings", []) + [w for f in res["files"] for w in f["warnings"]]:
         print(f"sublayer: warning: {w}", file=sys.stderr)
     print(res["table"])

@@ -76,7 +76,9 @@ def test_summary_figures(report):
     for f in (a, b):
         assert f["ploughs"] is None or isinstance(f["ploughs"], int)
         assert f["drags"] is None or isinstance(f["drags"], int)
-    json.dumps({k: v for k, v in res.items() if k != "table"})   # JSON-friendly
+    json.dumps({k: v for k, v in res.items() if k != "table"}, allow_nan=False)   # strict JSON
+    assert a["bands"]["0-5"]["samples"] == 0 and a["bands"]["0-5"]["vertical"]["mean"] is None
+    assert a["bead_width"] == 0.8
     lines = res["table"].splitlines()
     assert lines[0].split()[0].startswith("wedge10_h0.6")
     row = next(l for l in lines if l.startswith("time ratio to first"))
@@ -87,13 +89,14 @@ def test_summary_figures(report):
 def test_cli_prints_the_table_and_writes_json(tmp_path, capsys):
     out = tmp_path / "r.json"
     rc = main(["evaluate", "--mesh", WEDGE, *FILES, "--report", str(tmp_path / "rep"),
-               "--set", "evaluate.samples=2000", "--json", str(out)])
+               "--set", "evaluate.samples=2000", "--json", str(out), "--nozzle-width", "0.6"])
     cap = capsys.readouterr()
     assert rc == 0
     assert "print time" in cap.out and "5-15 deg: vertical mean |e| mm" in cap.out
     assert f"report: {tmp_path / 'rep' / 'index.html'}" in cap.out
     data = json.loads(out.read_text())
     assert len(data["files"]) == 2 and data["samples"] == 2000
+    assert [f["bead_width"] for f in data["files"]] == [0.6, 0.6]     # the option wins over the header
 
 
 def test_cli_bad_input_is_one_line(tmp_path, capsys):
