@@ -127,13 +127,14 @@ def _samples(a: np.ndarray, b: np.ndarray, step: float) -> tuple[np.ndarray, np.
 
 
 def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarray, w: float,
-                tau: float, alpha_deg: float, tol: float, chunk: int = 1000, lookback: int = 20000) -> dict:
+                tau: float, alpha_deg: float, tol: float, chunk: int = 1000, lookback: int = 20000, detail: bool = False) -> dict:
     """Ploughs and drags of moves p0[i] -> p1[i] ((n,3), rows in print order).
 
     Queries are processed in chunks of consecutive samples; each chunk is compared with the
     earlier beads whose top is above the chunk's lowest tip (lower beads can never be ploughed),
     which keeps the whole-file replay to a few vectorised queries. Only the last `lookback`
     extrusion moves before a chunk are looked at: layers go up, so older beads are lower.
+    With detail=True the result also lists every violation as (query row, bead row, depth).
     """
     step = w / 2.0
     res = {"ext_samples": 0, "travel_samples": 0, "ploughs": 0, "drags": 0, "plough_max": 0.0,
@@ -181,7 +182,34 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
                 keep &= ~((path[si] == path[qseg]) & (arc_q - arc_b < own_window))
             qi, si, d, ts = qi[keep], si[keep], d[keep], ts[keep]
             zb = p0[ei[si], 2] + (p1[ei[si], 2] - p0[ei[si], 2]) * ts
-            depth = zb - (cq[qi, 2] + surface_height(d, w, tau, alpha_deg))
+            zt = cq[qi, 2].copy()
+            # A bead's end seen obliquely: measure where the end is nearest to this move (the
+            # move's own slope is not a plough), at the one sample nearest that foot.
+            end = ((ts <= 1e-9) & (prev_seg[si] < 0)) | ((ts >= 1 - 1e-9) & (next_seg[si] < 0))
+            if end.any():
+                qe = np.nonzero(end)[0]
+                r = rows[row_of[c0 + qi[qe]]]
+                a, b = p0[r], p1[r]
+                qpt = np.where((ts[qe] <= 1e-9)[:, None], p0[ei[si[qe]], :2], p1[ei[si[qe]], :2])
+                ab = b[:, :2] - a[:, :2]
+                l2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-18)
+                u = np.clip(np.einsum("ij,ij->i", qpt - a[:, :2], ab) / l2, 0.0, 1.0)
+                n_on = np.maximum(1, np.ceil(np.sqrt(l2) / step))
+                mine = np.abs(u - tq[c0 + qi[qe]]) <= 0.5 / n_on + 1e-9
+                if name == "ext":
+                    # The foot must be this strand's nearest point, not a clamped joint.
+                    qr = row_of[c0 + qi[qe]]
+                    mine &= ~((u >= 1 - 1e-9) & (next_seg[qr] >= 0)) & ~((u <= 1e-9) & (prev_seg[qr] >= 0))
+                d[qe] = np.linalg.norm(a[:, :2] + ab * u[:, None] - qpt, axis=1)
+                zt[qe] = a[:, 2] + (b[:, 2] - a[:, 2]) * u
+                drop = np.zeros(len(qi), bool)
+                drop[qe[~mine]] = True
+                qi, si, d, zb, zt = qi[~drop], si[~drop], d[~drop], zb[~drop], zt[~drop]
+            depth = zb - (zt + surface_height(d, w, tau, alpha_deg))
+            if detail:
+                badp = depth > tol
+                res.setdefault(f"{key}_pairs", []).extend(zip(rows[row_of[c0 + qi[badp]]].tolist(),
+                                                       ei[si[badp]].tolist(), depth[badp].tolist()))
             worst = np.full(len(cq), -np.inf)
             np.maximum.at(worst, qi, depth)
             res[key] += int((worst > tol).sum())

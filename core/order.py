@@ -120,6 +120,17 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     prv_ok = segs[np.minimum(prv, len(segs) - 1)] == segs - 1
     lm = interference.local_nearest(qi, si, d, t, np.where(prv_ok, prv, -1), np.where(nxt_ok, nxt, -1))
     qi, si, d, t = qi[lm], si[lm], d[lm], t[lm]
+    # A neighbour's nearest point at its own end, seen from inside this path, measures this
+    # path's slope; the end vertex itself, as a sample, sees this path at its true nearest
+    # point, so such pairs are left to it (end against end stays).
+    first_seg = ~prv_ok[si]
+    last_seg = ~nxt_ok[si]
+    n_end = ((t <= 1e-9) & first_seg) | ((t >= 1 - 1e-9) & last_seg)
+    qpos = pos[qi]
+    qv0 = np.floor(qpos).astype(np.int64)
+    q_is_end = (qpos == np.floor(qpos)) & ((qv0 == off[:-1][path_of_v[qv0]]) | (qv0 == off[1:][path_of_v[qv0]] - 1))
+    ok = ~n_end | q_is_end
+    qi, si, d, t = qi[ok], si[ok], d[ok], t[ok]
     q, g = pos[qi], segs[si]
     zb = xyz[g, 2] + (xyz[g + 1, 2] - xyz[g, 2]) * t
     # Height difference beyond what the nozzle's surface clears at that distance: positive,
@@ -141,9 +152,14 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
 
 
 def split_paths(ps: PathSet, paths: np.ndarray, params: Params, band: float,
-                ident: np.ndarray | None = None, arc: np.ndarray | None = None) -> np.ndarray:
+                ident: np.ndarray | None = None, arc: np.ndarray | None = None,
+                key: np.ndarray | None = None) -> np.ndarray:
     """Cut positions (fractional vertex indices of ps, strictly inside a path) that remove the
-    height-order flips of `paths` against their neighbours and their self-ploughing."""
+    height-order flips of `paths` against their neighbours and their self-ploughing.
+
+    A flip is looked for against each neighbouring original path (`key`, per vertex of ps),
+    not against its pieces: a path lower than one piece of a neighbour and higher than another
+    piece of it would otherwise close a cycle through the neighbour's own order."""
     e = interference.eps(params.w, params.tau, params.alpha_deg, ps.h)
     own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
     v, g, dz, d, t = interference_pairs(ps, paths, params, e, own, params.w / 2, ident, arc)
@@ -179,24 +195,35 @@ def split_paths(ps: PathSet, paths: np.ndarray, params: Params, band: float,
 
     # Height order flips against a neighbouring piece (fig. 14), pieces being the paths cut
     # where the self-ploughing said.
+    # Each pair speaks for both of its ends: the sample's position and the neighbour's nearest
+    # point (with the opposite sign), so a flip is seen along either path.
     bnd = np.unique(np.concatenate([off[:-1][paths].astype(float), np.asarray(cuts, float)]))
-    pv = np.searchsorted(bnd, v, "right") - 1
-    pg = np.searchsorted(bnd, g + t, "right") - 1
-    other = pv != pg
-    sgn = np.where(dz > band, 1, np.where(dz < -band, -1, 0))
-    m = other & (sgn != 0)
+    # Neighbours are told apart by original path (`key`), and pieces of one's own original
+    # path by piece.
+    k_of = key if key is not None else path_of_v
+    K = int(k_of.max()) + 1 if len(k_of) else 1
+    pos = np.concatenate([v, g + t])
+    ko_v, ko_g = k_of[vi], k_of[g]
+    pc_v, pc_g = path_of_v[vi], path_of_v[g]
+    same_o = ko_v == ko_g
+    kk = np.concatenate([np.where(same_o, K + pc_g, ko_g), np.where(same_o, K + pc_v, ko_v)])
+    own_k = np.concatenate([np.where(same_o, K + pc_v, ko_v), np.where(same_o, K + pc_g, ko_g)])
+    sg1 = np.where(dz > band, 1, np.where(dz < -band, -1, 0))
+    ss = np.concatenate([sg1, -sg1])
+    dd = np.concatenate([d, d])
+    pp = np.searchsorted(bnd, pos, "right") - 1
+    m = (kk != own_k) & (ss != 0)
     if m.any():
-        vv, kk, ss, dd = v[m], pg[m], sgn[m], d[m]
-        # One verdict per (sample, neighbour piece): the nearest point's.
-        o = np.lexsort((dd, kk, vv))
-        vv, kk, ss = vv[o], kk[o], ss[o]
-        first = np.concatenate([[True], (vv[1:] != vv[:-1]) | (kk[1:] != kk[:-1])])
-        vv, kk, ss = vv[first], kk[first], ss[first]
-        pp = np.searchsorted(bnd, vv, "right") - 1
-        o = np.lexsort((vv, kk, pp))
-        vv, kk, ss, pp = vv[o], kk[o], ss[o], pp[o]
+        pos, kk, ss, dd, pp = pos[m], kk[m], ss[m], dd[m], pp[m]
+        # One verdict per (position, neighbour): the nearest point's.
+        o = np.lexsort((dd, kk, pos))
+        pos, kk, ss, pp = pos[o], kk[o], ss[o], pp[o]
+        first = np.concatenate([[True], (pos[1:] != pos[:-1]) | (kk[1:] != kk[:-1])])
+        pos, kk, ss, pp = pos[first], kk[first], ss[first], pp[first]
+        o = np.lexsort((pos, kk, pp))
+        pos, kk, ss, pp = pos[o], kk[o], ss[o], pp[o]
         flip = (pp[1:] == pp[:-1]) & (kk[1:] == kk[:-1]) & (ss[1:] != ss[:-1])
-        cuts.extend(((vv[:-1][flip] + vv[1:][flip]) / 2).tolist())
+        cuts.extend(((pos[:-1][flip] + pos[1:][flip]) / 2).tolist())
     c = np.asarray(sorted(set(cuts)), float)
     if len(c) == 0:
         return c
@@ -207,37 +234,113 @@ def split_paths(ps: PathSet, paths: np.ndarray, params: Params, band: float,
 
 # ---- the height-constraint graph ----------------------------------------------------------
 
-def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, rounds: int = 2):
+def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, rounds: int = 2,
+              fixed: np.ndarray | None = None) -> list:
     """Split until no height order flips (or `rounds` passes): each pass works on the pieces of
     the last as separate polylines, because a cut makes new path ends whose neighbours see them.
-    A cut inside a segment adds a vertex there. Returns the pieces as a PathSet, the original
-    path of each and, per piece vertex, its fractional vertex position in ps."""
+    A cut inside a segment adds a vertex there. `fixed` paths (the untouched ones) are
+    neighbours that are never cut. Returns the runs (path, a, b): pieces of path between
+    fractional vertex positions a < b of ps."""
     runs = [(int(p), float(ps.off[p]), float(ps.off[p + 1] - 1)) for p in paths.tolist()
             if ps.off[p + 1] - ps.off[p] >= 2]
-    arc0 = _arc(ps)
     path_of_v = np.repeat(np.arange(len(ps)), np.diff(ps.off))
+    fixed_runs = _whole(ps, fixed)
     for _ in range(rounds):
-        cur, pmap = _pieces(ps, runs)
-        cuts = split_paths(cur, np.arange(len(cur)), params, band)
+        cur, pmap = _pieces(ps, runs + fixed_runs)
+        orig = path_of_v[np.clip(np.floor(pmap).astype(np.int64), 0, len(path_of_v) - 1)]
+        cuts = split_paths(cur, np.arange(len(cur)), params, band, key=orig)
         if len(cuts) == 0:
             break
-        k0 = np.floor(cuts).astype(np.int64)
-        gpos = pmap[k0] + (pmap[np.minimum(k0 + 1, len(pmap) - 1)] - pmap[k0]) * (cuts - k0)
-        piece_of = np.repeat(np.arange(len(cur)), np.diff(cur.off))[k0]
-        new_runs = []
-        for j, (p, a, b) in enumerate(runs):
-            cs = np.sort(gpos[piece_of == j])
-            cs = cs[(cs > a + 1e-3) & (cs < b - 1e-3)]
-            if len(cs) > 1:
-                cs = cs[np.concatenate([[True], np.diff(cs) > 1e-3])]
-            edges = [a] + cs.tolist() + [b]
-            new_runs.extend((p, edges[i], edges[i + 1]) for i in range(len(edges) - 1))
+        new_runs = cut_runs(runs, pmap, cur.off, cuts)
         if len(new_runs) == len(runs):
             break
         runs = new_runs
-    cur, pmap = _pieces(ps, runs)
-    parent = np.asarray([r[0] for r in runs], np.int64)
-    return cur, parent, pmap
+    return runs
+
+
+def _whole(ps: PathSet, paths: np.ndarray | None) -> list:
+    if paths is None:
+        return []
+    return [(int(p), float(ps.off[p]), float(ps.off[p + 1] - 1)) for p in np.asarray(paths).tolist()
+            if ps.off[p + 1] - ps.off[p] >= 2]
+
+
+def cut_runs(runs: list, pmap: np.ndarray, off: np.ndarray, cuts: np.ndarray) -> list:
+    """Runs cut at positions given in piece vertex units (fractional indices into pmap)."""
+    if len(cuts) == 0:
+        return runs
+    k0 = np.floor(cuts).astype(np.int64)
+    gpos = pmap[k0] + (pmap[np.minimum(k0 + 1, len(pmap) - 1)] - pmap[k0]) * (cuts - k0)
+    piece_of = np.repeat(np.arange(len(off) - 1), np.diff(off))[k0]
+    out = []
+    for j, (p, a, b) in enumerate(runs):
+        cs = np.sort(gpos[piece_of == j])
+        cs = cs[(cs > a + 1e-3) & (cs < b - 1e-3)]
+        if len(cs) > 1:
+            cs = cs[np.concatenate([[True], np.diff(cs) > 1e-3])]
+        edges = [a] + cs.tolist() + [b]
+        out.extend((p, edges[i], edges[i + 1]) for i in range(len(edges) - 1))
+    return out
+
+
+def sccs(n: int, src: np.ndarray, dst: np.ndarray) -> list[list[int]]:
+    """Strongly connected components with more than one node (iterative Tarjan)."""
+    adj: list[list[int]] = [[] for _ in range(n)]
+    for a, b in zip(src.tolist(), dst.tolist()):
+        adj[a].append(b)
+    index = [-1] * n
+    low = [0] * n
+    on = [False] * n
+    stack: list[int] = []
+    out: list[list[int]] = []
+    counter = 0
+    for root in range(n):
+        if index[root] >= 0:
+            continue
+        work = [(root, 0)]
+        while work:
+            v, i = work.pop()
+            if i == 0:
+                index[v] = low[v] = counter
+                counter += 1
+                stack.append(v)
+                on[v] = True
+            if i < len(adj[v]):
+                work.append((v, i + 1))
+                w = adj[v][i]
+                if index[w] < 0:
+                    work.append((w, 0))
+                elif on[w]:
+                    low[v] = min(low[v], index[w])
+                continue
+            if low[v] == index[v]:
+                comp = []
+                while True:
+                    w = stack.pop()
+                    on[w] = False
+                    comp.append(w)
+                    if w == v:
+                        break
+                if len(comp) > 1:
+                    out.append(sorted(comp))
+            if work:
+                u = work[-1][0]
+                low[u] = min(low[u], low[v])
+    return out
+
+
+def cliff_cuts(pieces: PathSet, nodes: list[int], band: float) -> np.ndarray:
+    """For pieces caught in a cycle: a cut in the middle of each one's steepest height step, so
+    its high end and its low part can go to different places in the order."""
+    out = []
+    for j in nodes:
+        a, b = int(pieces.off[j]), int(pieces.off[j + 1])
+        z = pieces.xyz[a:b, 2]
+        if len(z) < 2 or z.max() - z.min() <= band:
+            continue
+        k = int(np.argmax(np.abs(np.diff(z))))
+        out.append(a + k + 0.5)
+    return np.asarray(out, float)
 
 
 def _at(path_of_v: np.ndarray, arc0: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -286,15 +389,16 @@ def _pieces(ps: PathSet, runs: list) -> tuple[PathSet, np.ndarray]:
                    np.ones(len(runs), bool), roles, {}), pos
 
 
-def constraint_edges(pieces: PathSet, params: Params, band: float) -> tuple[np.ndarray, np.ndarray, int]:
-    """Edges A -> B (A lower: print A first) between the pieces, and the number of piece pairs
-    whose two sides disagree (2-cycles, decided by the larger height difference)."""
+def constraint_edges(pieces: PathSet, params: Params, band: float):
+    """Edges A -> B (A lower: print A first) between the pieces, the number of piece pairs
+    whose two sides disagree (2-cycles, decided by the larger height difference) and each
+    edge's weight (how deep the plough would be if it were violated, mm)."""
     n = len(pieces)
     e = interference.eps(params.w, params.tau, params.alpha_deg, pieces.h)
     own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
     v, g, dz, _, _ = interference_pairs(pieces, np.arange(n), params, e, own, params.w / 2)
     if n == 0 or len(v) == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64), 0
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), 0, np.zeros(0)
     path_of_v = np.repeat(np.arange(n), np.diff(pieces.off))
     sv = path_of_v[np.floor(v).astype(np.int64)]
     sg = path_of_v[g]
@@ -305,7 +409,7 @@ def constraint_edges(pieces: PathSet, params: Params, band: float) -> tuple[np.n
     wgt = np.abs(dz)
     key = lo * n + hi
     if len(key) == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64), 0
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), 0, np.zeros(0)
     uk, inv = np.unique(key, return_inverse=True)
     wmax = np.zeros(len(uk))
     np.maximum.at(wmax, inv, wgt)
@@ -318,35 +422,36 @@ def constraint_edges(pieces: PathSet, params: Params, band: float) -> tuple[np.n
     # A pair whose two sides disagree is a 2-cycle; it matters only when the losing side would
     # still plough by more than the tolerance (2 x band).
     conflicts = int((has_rev & (a < b) & (np.minimum(wmax, w_rev) > 2 * band)).sum())
-    return a[win], b[win], conflicts
+    return a[win], b[win], conflicts, wmax[win]
 
 
-def break_cycles(n: int, src: np.ndarray, dst: np.ndarray, height: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-    """Kahn's algorithm; when every remaining subpath waits on another (a cycle), release the
-    lowest one (its remaining incoming edges are dropped). Returns the acyclic edges and the
-    number of releases. Deterministic, O(n + m), never loops forever."""
+def break_cycles(n: int, src: np.ndarray, dst: np.ndarray, height: np.ndarray,
+                 weight: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+    """Kahn's algorithm; when every remaining subpath waits on another (a cycle), release one:
+    the one whose waiting costs least (the smallest deepest plough among its remaining
+    incoming edges), the lowest on ties (the paper's lowest-first rule). Its remaining incoming
+    edges are dropped. Returns the acyclic edges and the number of releases. Deterministic,
+    O(n log n + m) per release, never loops forever."""
     if len(src) == 0:
         return src, dst, 0
+    w = np.ones(len(src)) if weight is None else np.asarray(weight, float)
     indeg = np.bincount(dst, minlength=n).astype(np.int64)
     order = np.argsort(src, kind="stable")
-    s_sorted, d_sorted = src[order], dst[order]
-    start = np.searchsorted(s_sorted, np.arange(n + 1))
+    d_sorted = dst[order]
+    start = np.searchsorted(src[order], np.arange(n + 1))
     alive = np.ones(len(src), bool)
     done = np.zeros(n, bool)
     ready = [int(i) for i in np.nonzero(indeg == 0)[0]]
-    rank = np.argsort(np.lexsort((np.arange(n), height)))  # lowest first, then index
-    by_height = np.lexsort((np.arange(n), height)).tolist()
-    hp = 0
     released = 0
     left = n
     while left:
         if not ready:
-            while done[by_height[hp]]:
-                hp += 1
-            j = by_height[hp]
-            # Drop j's remaining incoming edges.
-            dead = np.nonzero(alive[order] & (d_sorted == j))[0]
-            alive[order[dead]] = False
+            live = alive & ~done[src]
+            wmax = np.zeros(n)
+            np.maximum.at(wmax, dst[live], w[live])
+            cand = np.nonzero(~done)[0]
+            j = int(cand[np.lexsort((cand, height[cand], wmax[cand]))[0]])
+            alive[live & (dst == j)] = False
             indeg[j] = 0
             released += 1
             ready.append(j)
@@ -362,7 +467,6 @@ def break_cycles(n: int, src: np.ndarray, dst: np.ndarray, height: np.ndarray) -
                 indeg[t] -= 1
                 if indeg[t] == 0 and not done[t]:
                     ready.append(t)
-    del rank
     return src[alive], dst[alive], released
 
 
@@ -725,29 +829,41 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         # block's last extrusion, where the source is never retracted.
         ext = np.nonzero(program.extruding[s:t])[0]
         ins = s + int(ext[-1]) + 1 if len(ext) else t
+        src_items: list = []
         cur = s
         for p in tin.tolist():
             ls, lt = int(ps.line_start[p]), int(ps.line_stop[p])
             if ls > cur:
-                items.append(("src", cur, ls))
+                src_items.append(("src", cur, ls))
             cur = lt
         if ins > cur:
-            items.append(("src", cur, ins))
+            src_items.append(("src", cur, ins))
         # Where the printer is when the reordered paths begin: after the last kept move.
         kept = np.ones(ins - s, bool)
         for p in tin.tolist():
             kept[int(ps.line_start[p]) - s:int(ps.line_stop[p]) - s] = False
         moves = np.nonzero(kept & np.isin(program.kind[s:ins], (MOVE, ARC)))[0]
         here = program.xyz[s + int(moves[-1]), :2] if len(moves) else start_xy
-        # Split only where either order would plough by more than the tolerance; order by
-        # anything beyond half of it.
-        pieces, parent, pmap = split_all(ps, tin, params, 2 * band)
-        path_of_v = np.repeat(np.arange(len(ps)), np.diff(ps.off))
-        src_e, dst_e, conflicts = constraint_edges(pieces, params, band)
+        # Split only where either order would plough by more than the tolerance (against
+        # touched and untouched neighbours); order by anything beyond half of it.
+        un = pin[~ps.touched[pin]]
+        runs = split_all(ps, tin, params, 2 * band, fixed=un)
+        fixed_runs = _whole(ps, un)
+        nT = len(runs)
+        allp, pmap = _pieces(ps, runs + fixed_runs)
+        src_e, dst_e, conflicts, wts = constraint_edges(allp, params, band)
+        pieces, _ = _pieces(ps, runs)
+        # Untouched paths print as the slicer put them; a touched piece lower than one of them
+        # goes before them all (with everything it waits on), the rest after.
+        early, clash = _early_pieces(nT, src_e, dst_e, wts, 2 * band)
+        inner = (src_e < nT) & (dst_e < nT)
+        src_e, dst_e, wts = src_e[inner], dst_e[inner], wts[inner]
+        parent = np.asarray([r[0] for r in runs], np.int64)
         height = np.array([pieces.xyz[pieces.path(j), 2].mean() for j in range(len(pieces))])
-        src_e, dst_e, released = break_cycles(len(pieces), src_e, dst_e, height)
+        src_e, dst_e, released = break_cycles(len(pieces), src_e, dst_e, height, wts)
+        early = _close_early(early, src_e, dst_e)
         sp = Split(parent, pieces.off[:-1], pieces.off[1:] - 1, ())
-        stats["cycles_broken"] += conflicts + released
+        stats["cycles_broken"] += conflicts + released + clash
         stats["edges"] += int(len(src_e))
         stats["subpaths"] += int(len(sp.v0))
         first = pieces.xyz[sp.v0, :2]
@@ -756,12 +872,33 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         gap_cost = np.column_stack([1 + theta[:len(first)] / (2 * math.pi), 1 + theta[len(first):] / (2 * math.pi)])
         can_rev = np.array([reversible(ps.role[p] if p < len(ps.role) else "", bool(cfg["reverse_perimeters"]))
                             for p in sp.parent.tolist()], bool)
-        # Gaps the untouched paths already made in this block.
-        un = pin[~ps.touched[pin]]
         made0 = np.vstack([first_v[un], last_v[un]]) if len(un) else np.zeros((0, 2))
-        res = search(first, last, can_rev, gap_cost, src_e, dst_e, here, made0, D,
-                     deadline_share / max(1, n_blocks_with), clock=clock)
+        # The early group starts where the block's first extrusion would.
+        fe = s + int(ext[0]) if len(ext) else s
+        early_here = program.start_xyz[fe, :2]
+        share = deadline_share / max(1, n_blocks_with)
+        groups = []
+        for members, start_pt, made in ((np.nonzero(early)[0], early_here, np.zeros((0, 2))),
+                                        (np.nonzero(~early)[0], here, made0)):
+            if len(members) == 0:
+                groups.append(SearchResult([], 0.0, 0.0, [], 0, True))
+                continue
+            local = -np.ones(len(pieces), np.int64)
+            local[members] = np.arange(len(members))
+            m = (local[src_e] >= 0) & (local[dst_e] >= 0)
+            r = search(first[members], last[members], can_rev[members], gap_cost[members],
+                       local[src_e[m]], local[dst_e[m]], start_pt, made, D,
+                       share * len(members) / len(pieces), clock=clock)
+            glob = lambda order: [(int(members[j]), rv) for j, rv in order]
+            groups.append(SearchResult(glob(r.order), r.cost, r.greedy_cost, glob(r.greedy_order),
+                                       r.expansions, r.complete))
+        g_early, g_late = groups
+        res = SearchResult(g_early.order + g_late.order, g_early.cost + g_late.cost,
+                           g_early.greedy_cost + g_late.greedy_cost,
+                           g_early.greedy_order + g_late.greedy_order,
+                           g_early.expansions + g_late.expansions, g_early.complete and g_late.complete)
         stats["expansions"] += res.expansions
+        stats["early"] = stats.get("early", 0) + len(g_early.order)
         # Seams of the whole block: untouched in order, then the subpaths.
         def seams_of(order):
             fs = [first_v[un]] + [np.array([(last if r else first)[j] for j, r in order]).reshape(-1, 2)]
@@ -772,14 +909,56 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         stats["seams_greedy"] += seams_of(res.greedy_order)
         base = sum(len(x) for x in sub_ps_parts)
         part = _subset(pieces, Split(np.arange(len(pieces)), sp.v0, sp.v1, ()), res.order)
-        part.line_start, part.line_stop = ps.line_start[parent[[j for j, _ in res.order]]], ps.line_stop[parent[[j for j, _ in res.order]]]
         sub_ps_parts.append(part)
-        for k in range(len(part)):
-            items.append(("path", base + k, True))
+        n_early = len(g_early.order)
+        # Early pieces go in just before the block's first extrusion (the source is at the
+        # layer's Z and unretracted there), the rest after its last.
+        for it in src_items:
+            if n_early and it[1] <= fe < it[2]:
+                if fe > it[1]:
+                    items.append(("src", it[1], fe))
+                items.extend(("path", base + k, True) for k in range(n_early))
+                n_early = 0
+                if it[2] > fe:
+                    items.append(("src", fe, it[2]))
+            else:
+                if n_early and it[1] > fe:
+                    items.extend(("path", base + k, True) for k in range(n_early))
+                    n_early = 0
+                items.append(it)
+        items.extend(("path", base + k, True) for k in range(n_early))
+        items.extend(("path", base + k, True) for k in range(len(g_early.order), len(part)))
         if t > ins:
             items.append(("src", ins, t))
     paths = _concat(ps, sub_ps_parts)
     return emit.Plan(items, paths), stats
+
+
+def _early_pieces(nT: int, src: np.ndarray, dst: np.ndarray, w: np.ndarray, tol: float) -> tuple[np.ndarray, int]:
+    """Touched pieces (index < nT) that must print before an untouched path (edge piece ->
+    untouched), unless being late matters more (a heavier edge untouched -> piece). Also the
+    number of pieces caught both ways beyond the tolerance."""
+    before = np.zeros(nT)
+    after = np.zeros(nT)
+    m = (src < nT) & (dst >= nT)
+    np.maximum.at(before, src[m], w[m])
+    m = (src >= nT) & (dst < nT)
+    np.maximum.at(after, dst[m], w[m])
+    early = before > after
+    clash = int(((before > tol) & (after > tol)).sum())
+    return early, clash
+
+
+def _close_early(early: np.ndarray, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Everything an early piece waits on is early too."""
+    early = early.copy()
+    while True:
+        need = np.zeros(len(early), bool)
+        m = early[dst] & ~early[src]
+        if not m.any():
+            return early
+        need[src[m]] = True
+        early |= need
 
 
 def _concat(ps: PathSet, parts: list) -> PathSet:
