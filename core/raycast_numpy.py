@@ -148,8 +148,9 @@ class NumpyCaster:
         triangle cut by the strip is convex, so its y extent is that of its edges cut by the strip)."""
         p = xy[tri]  # (m, 3, 2)
         x = p[:, 0, 0], p[:, 1, 0], p[:, 2, 0]
-        xa = np.maximum(self.origin[0] + ix * self.cell, np.minimum(np.minimum(x[0], x[1]), x[2]))
-        xb = np.minimum(self.origin[0] + (ix + 1) * self.cell, np.maximum(np.maximum(x[0], x[1]), x[2]))
+        pad = 1e-9 * float(self.extent[:2].max())  # strips overlap a hair: rounding never drops a touch
+        xa = np.maximum(self.origin[0] + ix * self.cell - pad, np.minimum(np.minimum(x[0], x[1]), x[2]))
+        xb = np.minimum(self.origin[0] + (ix + 1) * self.cell + pad, np.maximum(np.maximum(x[0], x[1]), x[2]))
         y0 = np.full(len(tri), np.inf)
         y1 = np.full(len(tri), -np.inf)
         for k in range(3):
@@ -163,7 +164,6 @@ class NumpyCaster:
             ok = u <= v
             y0 = np.where(ok, np.minimum(y0, np.minimum(ya, yb)), y0)
             y1 = np.where(ok, np.maximum(y1, np.maximum(ya, yb)), y1)
-        pad = 1e-9 * float(self.extent[:2].max())
         iy0 = np.floor((y0 - pad - self.origin[1]) / self.cell)
         iy1 = np.floor((y1 + pad - self.origin[1]) / self.cell)
         ny = int(self.shape[1])

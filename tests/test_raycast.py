@@ -59,7 +59,17 @@ def shelf() -> trimesh.Trimesh:
     return trimesh.util.concatenate([a, b])
 
 
-MESHES = {"tilted_box": tilted_box, "sphere": sphere, "lumpy": lumpy, "shelf": shelf}
+@functools.cache
+def fan() -> trimesh.Trimesh:
+    """A cylinder tipped by 5 degrees: caps of long thin slivers across many grid cells, and
+    steep (not vertical) walls."""
+    m = trimesh.creation.cylinder(radius=20.0, height=5.0, sections=256)
+    m.apply_transform(trimesh.transformations.rotation_matrix(np.radians(5), [1, 0, 0]))
+    m.apply_translation([110.0, 90.0, 10.0])
+    return m
+
+
+MESHES = {"tilted_box": tilted_box, "sphere": sphere, "lumpy": lumpy, "shelf": shelf, "fan": fan}
 
 
 @functools.cache
@@ -264,21 +274,24 @@ def test_auto_backend_choice():
     assert Caster(m.vertices, m.faces, backend="numpy").backend == "numpy"
 
 
-def test_grid_parameters_do_not_change_answers():
-    """Coarse and fine grids, thin and thick slabs: same answers (the grid only prunes)."""
+@pytest.mark.parametrize("mesh", ["lumpy", "fan"])
+def test_grid_parameters_do_not_change_answers(mesh):
+    """Fine to coarse grids, thin to thick slabs: same answers (the grid only prunes). The
+    coarsest grid holds every triangle in one cell, i.e. it is a brute-force search."""
     from sublayer.core.raycast_numpy import NumpyCaster
 
-    m = lumpy()
+    m = MESHES[mesh]()
+    lo, hi = m.bounds
     rng = np.random.default_rng(3)
-    xy = rng.uniform(-7, 7, (3000, 2))
-    z = rng.uniform(-7, 7, 3000)
-    lo, hi = np.float64(-0.8), np.float64(0.5)
+    xy = rng.uniform(lo[:2] - 1, hi[:2] + 1, (3000, 2))
+    z = rng.uniform(lo[2] - 1, hi[2] + 1, 3000)
     ref = None
-    for cell, slab in [(0.05, 0.1), (0.5, 1.0), (3.0, 20.0), (50.0, 100.0)]:
-        got = NumpyCaster(m.vertices, m.faces, cell=cell, slab=slab).nearest(xy[:, 0], xy[:, 1], z, lo, hi)
+    for cell, slab in [(0.1, 0.2), (0.5, 1.0), (3.0, 20.0), (None, 2.0), (500.0, 1000.0)]:
+        got = NumpyCaster(m.vertices, m.faces, cell=cell, slab=slab).nearest(
+            xy[:, 0], xy[:, 1], z, np.float64(-0.8), np.float64(0.5))
         if ref is None:
             ref = got
-            assert got[2].sum() > 300
+            assert got[2].sum() > 200
         np.testing.assert_array_equal(got[2], ref[2])
         np.testing.assert_array_equal(got[0], ref[0])
 
