@@ -20,8 +20,7 @@ reversed cumulative minimum solves in closed form. Prefix sums are taken per chu
 that rounding never grows with the length of the file.
 
 G4 dwells count; heating waits (M109/M190), homing and firmware retraction do not, like the
-slicers' own "normal mode" estimates. Arcs are counted by their chord (the Program keeps
-end points only).
+slicers' own "normal mode" estimates. Arcs (G2/G3) are cut into 1 mm segments, as firmware does.
 """
 from __future__ import annotations
 
@@ -31,6 +30,7 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 
 from .errors import ConfigError
+from .arcs import arc_lines, arc_polyline
 from .gcode import ARC, MOVE, Program, code_part
 
 _CHUNK = 4096
@@ -210,33 +210,59 @@ def _min_plus_forward(cap: np.ndarray, gain: np.ndarray) -> np.ndarray:
     return r[::-1]
 
 
+def _with_arcs(program: Program, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-segment deltas and their source line: each G2/G3 becomes the short segments
+    firmware cuts it into (E shared by length); every other line is one segment."""
+    n = len(d)
+    arcs = arc_lines(program)
+    if len(arcs) == 0:
+        return d, np.arange(n)
+    start = program.start_xyz
+    extra_d, extra_owner = [], []
+    d = d.copy()
+    for i in arcs.tolist():
+        pts = arc_polyline(start[i], program.xyz[i], program.lines[i], step=1.0)
+        seg = np.diff(pts, axis=0)
+        ln = np.linalg.norm(seg, axis=1)
+        share = ln / ln.sum() if ln.sum() > 0 else np.full(len(ln), 1.0 / len(ln))
+        extra_d.append(np.column_stack([seg, d[i, 3] * share]))
+        extra_owner.append(np.full(len(seg), i))
+        d[i] = 0.0
+    d_all = np.vstack([d] + extra_d)
+    owner = np.concatenate([np.arange(n)] + extra_owner)
+    order = np.argsort(owner, kind="stable")      # an arc's segments right after its (emptied) row
+    return d_all[order], owner[order]
+
+
 def estimate(program: Program, limits: Limits | None = None) -> TimeEstimate:
     """Seconds to run `program` on a printer with `limits` (the file's own M20x override them)."""
     lim = _limit_arrays(program, limits or Limits())
     n = len(program)
     dwell, stops = _scan_other(program)
     per_line = dwell.copy()
-    is_move = (program.kind == MOVE) | (program.kind == ARC)
     d = np.zeros((n, 4))
     d[:, :3] = program.xyz - program.start_xyz
     d[:, 3] = program.de
+    d, owner = _with_arcs(program, d)
+    is_move = ((program.kind == MOVE) | (program.kind == ARC))[owner]
     lxyz = np.sqrt(np.einsum("ij,ij->i", d[:, :3], d[:, :3]))
     e_only = lxyz < 1e-9
     length = np.where(e_only, np.abs(d[:, 3]), lxyz)
     blk = np.nonzero(is_move & (length > 1e-9))[0]
     if len(blk) == 0:
         return TimeEstimate(float(per_line.sum()), per_line, 0, float(dwell.sum()))
+    line = owner[blk]                            # the source line of each block
 
     def at(name: str) -> np.ndarray:
         v = lim[name]
-        return np.full(len(blk), v) if np.isscalar(v) else np.asarray(v)[blk]
+        return np.full(len(blk), v) if np.isscalar(v) else np.asarray(v)[line]
 
     L = length[blk]
     u = d[blk] / L[:, None]                      # per-axis share of the block's speed
     au = np.abs(u)
     extruding = (d[blk, 3] > 1e-9) & ~e_only[blk]
     travel = ~e_only[blk] & ~extruding
-    feed = program.f[blk] / 60.0
+    feed = program.f[line] / 60.0
     feed = np.where(feed > 0, feed, np.where(e_only[blk], at("feed_e"), at("feed_x")))
     feed = np.maximum(feed, np.where(travel, at("min_feed_travel"), at("min_feed_print")))
     axis_feed = np.column_stack([at("feed_x"), at("feed_y"), at("feed_z"), at("feed_e")])
@@ -257,7 +283,7 @@ def estimate(program: Program, limits: Limits | None = None) -> TimeEstimate:
     junction = np.minimum(np.minimum(v_nom[:-1], v_nom[1:]), jl)
     # a wait, dwell or homing between two blocks empties the planner: they meet at rest
     cum = np.concatenate([[0], np.cumsum(stops)])
-    stopped = (cum[blk[1:]] - cum[blk[:-1] + 1]) > 0
+    stopped = (cum[line[1:]] - cum[line[:-1] + 1]) > 0
     junction = np.where(stopped, np.minimum(safe[:-1], safe[1:]), junction)
     # squared entry speeds: cap at junctions, safe start, then backward and forward passes
     m = len(blk)
@@ -271,7 +297,7 @@ def estimate(program: Program, limits: Limits | None = None) -> TimeEstimate:
     vi = np.sqrt(np.maximum(s[:-1], 0.0))
     vo = np.sqrt(np.maximum(s[1:], 0.0))
     t = _trapezoid(L, v_nom, acc, vi, vo)
-    per_line[blk] += t
+    np.add.at(per_line, line, t)
     return TimeEstimate(float(per_line.sum()), per_line, int(m), float(dwell.sum()))
 
 

@@ -20,7 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import SublayerError
-from .gcode import Program
+from .arcs import arc_polyline
+from .gcode import ARC, Program
 
 _PIECE = 1.0          # mm, longest piece a move is cut into before rasterising
 _CHUNK = 4_000_000    # candidate cells processed at once (~200 MB of temporaries)
@@ -54,11 +55,22 @@ def bead_width(program: Program, fallback: float) -> float:
 
 
 def beads(program: Program, width: float) -> Beads:
-    """The beads of every extruding move (skirt and brim included: they lie off the part)."""
+    """The beads of every extruding move (skirt and brim included: they lie off the part);
+    an arc (G2/G3) is followed in 0.25 mm chords."""
     if not width > 0:
         raise SublayerError(f"{program.name}: bead width must be > 0 mm, got {width!r}")
     idx = np.nonzero(program.extruding)[0]
-    return Beads(program.start_xyz[idx], program.xyz[idx].copy(), float(width), idx)
+    a, b = program.start_xyz[idx], program.xyz[idx].copy()
+    is_arc = program.kind[idx] == ARC
+    if is_arc.any():
+        keep_a, keep_b, keep_i = [a[~is_arc]], [b[~is_arc]], [idx[~is_arc]]
+        for k in np.nonzero(is_arc)[0].tolist():
+            pts = arc_polyline(a[k], b[k], program.lines[idx[k]], step=0.25)
+            keep_a.append(pts[:-1])
+            keep_b.append(pts[1:])
+            keep_i.append(np.full(len(pts) - 1, idx[k]))
+        a, b, idx = np.vstack(keep_a), np.vstack(keep_b), np.concatenate(keep_i)
+    return Beads(a, b, float(width), idx)
 
 
 @dataclass

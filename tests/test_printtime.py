@@ -150,3 +150,11 @@ def test_fixture_time_is_monotonic_in_a_global_feed_factor(k):
     base = printtime.estimate(prog).total
     scaled = printtime.estimate(dataclasses.replace(prog, f=prog.f * k)).total
     assert (scaled < base) if k > 1 else (scaled > base)
+
+
+@pytest.mark.parametrize("arc", ["G3 X-10 Y0 I-10 J0 E1", "G3 X-10 Y0 R10 E1", "G2 X-10 Y0 I-10 J0 E1"])
+def test_arcs_are_timed_by_their_length(arc):
+    """A half circle of radius 10 mm at 10 mm/s takes pi seconds (jerk 8 mm/s: ~no ramps)."""
+    prog = parse(LIMITS + f"G90\nM83\nG1 X10 Y0 F600\n{arc} F600\n")
+    t = printtime.estimate(prog).per_line[-2]
+    assert t == pytest.approx(math.pi, rel=0.02)

@@ -254,3 +254,19 @@ def test_auto_placement_comes_from_the_first_file_only():
     moved = _shifted(prog, 1.0)
     ev = evaluate_programs(mesh, [prog, moved], _cfg(4000), transform="auto")
     assert ev.files[1].bands["5-15"]["vertical"]["mean"] > 1.2 * ev.files[0].bands["5-15"]["vertical"]["mean"]
+
+
+# ---- arcs ------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("cmd,through,not_through", [
+    ("G3 X90 Y100 I-10 J0 E1", (100, 110), (100, 90)),     # counter-clockwise: over the top
+    ("G2 X90 Y100 I-10 J0 E1", (100, 90), (100, 110)),     # clockwise: under
+    ("G2 X90 Y100 R10 E1", (100, 90), (100, 110)),         # R across a diameter: centre mid-chord
+    # a quarter chord with R10: the short clockwise arc has its centre at (110, 110)
+    ("G2 X100 Y110 R10 E1", (110 - 10 / 2 ** 0.5, 110 - 10 / 2 ** 0.5), (100 + 10 / 2 ** 0.5, 100 + 10 / 2 ** 0.5)),
+])
+def test_arc_beads_follow_the_arc(cmd, through, not_through):
+    prog = parse(f"G90\nM83\nG1 X110 Y100 Z0.3 F1200\n{cmd}\n")
+    hf = surface.printed_surface(prog, np.array([80.0, 80.0]), np.array([120.0, 120.0]), 0.8)
+    z = hf.at(np.array([through, not_through, (105, 105)], float))
+    assert z[0] == pytest.approx(0.3) and np.isneginf(z[1]) and np.isneginf(z[2])   # not the chord
