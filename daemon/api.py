@@ -193,11 +193,13 @@ class LoopBudget:
                 self.waited += pause
                 await asyncio.sleep(pause)
                 self._drain()
-            t0 = time.perf_counter()
+            # the loop thread's CPU time: waiting for the GIL (the engine's worker thread) or
+            # for the socket is not work the serial path lost
+            t0 = time.thread_time()
             try:
                 yield
             finally:
-                self.debt += time.perf_counter() - t0
+                self.debt += time.thread_time() - t0
 
 
 @web.middleware

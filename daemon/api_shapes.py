@@ -17,6 +17,11 @@ import numpy as np
 from sublayer.core import gcode
 
 
+# The engine's own statistic names (core.antialias, core.order, core.stream) -> LayerStats.
+ENGINE_NAMES = {"displaced": "vertices_displaced", "max_delta": "max_abs_delta", "t_order": "ordering_time",
+                "seams_after": "seams", "h": "height"}
+
+
 def layer_stats(info: Optional[Mapping]) -> Optional[dict]:
     if not info:
         return None
@@ -24,7 +29,15 @@ def layer_stats(info: Optional[Mapping]) -> Optional[dict]:
     stats = info.get("stats")
     if isinstance(stats, Mapping):
         for k, v in stats.items():
+            if k == "passed" and isinstance(v, str):      # the engine skipped the layer: why
+                out.setdefault("reason", v)
+                out["passed"] = True
+                continue
             out.setdefault(k, v)
+            if k in ENGINE_NAMES:
+                out.setdefault(ENGINE_NAMES[k], v)
+    if out.get("reason") is None and isinstance(out.get("passed"), str):
+        out["reason"], out["passed"] = out["passed"], True
     if "n" not in out and "index" in info:
         out["n"] = info["index"]
     out.setdefault("passed", info.get("status") == "passed")

@@ -87,3 +87,15 @@ def test_previous_layer_gives_start_position_and_z():
     assert joined["z"] == pytest.approx(3.6)
     # the first path now starts where the previous layer's last move ended
     assert sum(map(len, joined["after"])) == sum(map(len, alone["after"])) + 1
+
+
+def test_engine_statistics_get_published_names():
+    info = {"index": 3, "status": "processed", "time_ms": 40.0, "estimated_print_s": 9.0,
+            "stats": {"displaced": 120, "max_delta": 0.28, "t_order": 0.012, "seams_after": 2,
+                      "vertices": 900, "h": 0.6, "z": 1.8}}
+    s = api_shapes.layer_stats(info)
+    assert (s["vertices_displaced"], s["max_abs_delta"], s["ordering_time"], s["seams"], s["height"]) == \
+        (120, 0.28, 0.012, 2, 0.6)
+    assert s["passed"] is False and s["processing_time"] == 0.04
+    skipped = api_shapes.layer_stats({"index": 4, "status": "processed", "stats": {"passed": "outside mesh"}})
+    assert skipped["passed"] is True and skipped["reason"] == "outside mesh"

@@ -1,7 +1,7 @@
 """The dashboard in a real browser (Debian's chromium, driven by Playwright) against the real daemon.
 
-The daemon runs with its built-in simulated printer (printer.port "virtual") and the
-layer-cutting reference engine; a host
+The daemon runs with its built-in simulated printer (printer.port "virtual") and the dome
+mesh, so layers are really anti-aliased; a host
 streams a fixture print through the daemon's pty a layer at a time. The test loads the
 dashboard, gives it the token, watches the layer counter advance and the layer canvas fill,
 uploads a mesh through the form, restarts the API and sees the page reconnect by itself,
@@ -10,6 +10,7 @@ presses cancel, and saves screenshots to artifacts/.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import shutil
 import threading
@@ -20,8 +21,9 @@ import pytest
 
 from peers import harness
 from peers.host import SerialHost
+from sublayer.core.config import merge
 from sublayer.daemon.api import start_api
-from sublayer.daemon.assembler import IdentityEngine
+from sublayer.daemon.service import Daemon
 
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(120)]
 
@@ -31,8 +33,13 @@ CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]
 TOKEN = "e2e-token"
-PRINT = ROOT / "fixtures" / "gcode" / "wedge10_h0.2_prusa_rel.gcode"
-MESH = ROOT / "fixtures" / "meshes" / "wedge10.stl"
+PRINT = ROOT / "fixtures" / "gcode" / "dome_h0.2_prusa_rel.gcode"   # 25 layers, raised from layer ~11
+MESH = ROOT / "fixtures" / "meshes" / "dome.stl"
+COLOURED = """() => { const c = document.getElementById('layer-canvas');
+  const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+  let n = 0; for (let i = 0; i < d.length; i += 4)
+    if (d[i + 3] > 0 && Math.abs(d[i] - d[i + 2]) > 60) n++;   // clearly red or blue
+  return n > 100; }"""
 
 
 def _need_chromium() -> None:
@@ -83,6 +90,18 @@ class Streamer(threading.Thread):
             host.close()
 
 
+@contextlib.asynccontextmanager
+async def anti_aliasing_daemon(cfg: dict):
+    """The real daemon as `sublayer serve --printer virtual --mesh dome.stl` runs it."""
+    daemon = Daemon(cfg, mesh_path=str(MESH), transform="auto")
+    await daemon.start()
+    try:
+        await harness.until(lambda: daemon.printer.state == "operational", 10, "printer operational")
+        yield daemon
+    finally:
+        await daemon.stop()
+
+
 async def _canvas_pixels(page, selector: str) -> int:
     return await page.evaluate(
         """(sel) => { const c = document.querySelector(sel);
@@ -100,22 +119,25 @@ async def test_dashboard_in_chromium(tmp_path):
     from playwright.async_api import async_playwright
 
     ARTIFACTS.mkdir(exist_ok=True)
-    cfg = harness.daemon_config(tmp_path, api={"bind": "127.0.0.1", "port": 0, "token": TOKEN,
-                                               "public_reads": False, "max_upload": 8,
-                                               "state_dir": str(tmp_path / "state")})
+    cfg = harness.daemon_config(tmp_path, api={
+        "bind": "127.0.0.1", "port": 0, "token": TOKEN, "public_reads": False, "max_upload": 8,
+        "state_dir": str(tmp_path / "state")})
+    cfg["host"]["group"] = ""
+    cfg = merge(cfg)                                        # the documented defaults for the rest
     cfg["printer"].update(port="virtual", virtual_speedup=40)   # the daemon's simulated printer
     streamer = None
     try:
-        async with harness.running_daemon(cfg, engine_factory=IdentityEngine) as daemon:
+        async with anti_aliasing_daemon(cfg) as daemon:
             runner = await start_api(daemon, cfg)
             port = runner.addresses[0][1]
-            streamer = Streamer(cfg["host"]["link"], _layers(PRINT), pause=0.3)
+            streamer = Streamer(cfg["host"]["link"], _layers(PRINT), pause=0.4)
             streamer.start()
             async with async_playwright() as pw:
                 browser = await pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
                 page = await browser.new_page(viewport={"width": 1280, "height": 900})
                 errors: list[str] = []
                 page.on("pageerror", lambda e: errors.append(str(e)))
+                page.on("pageerror", lambda e: print("page error:", e))    # shown if a wait times out
                 await page.goto(f"http://127.0.0.1:{port}/")
 
                 # reads need the token here: the page asks once and keeps it
@@ -138,6 +160,8 @@ async def test_dashboard_in_chromium(tmp_path):
                 await page.wait_for_function(
                     "() => document.getElementById('layer-title').textContent.includes('z ')", timeout=15_000)
                 assert await _canvas_pixels(page, "#layer-canvas") > 2000
+                # once the dome's top reaches the layers, moved paths show on the diverging scale
+                await page.wait_for_function(COLOURED, timeout=60_000)
                 assert await _canvas_pixels(page, "#chart-rate") > 200
                 assert "°C" in await page.inner_text("#temps")
 
@@ -147,10 +171,10 @@ async def test_dashboard_in_chromium(tmp_path):
                 await page.click("#mesh-upload")
                 await page.wait_for_function(
                     "() => document.getElementById('mesh-msg').textContent.includes('in use')", timeout=15_000)
-                assert daemon.mesh_name == "wedge10.stl"
-                assert (tmp_path / "state" / "meshes" / "wedge10.stl").read_bytes() == MESH.read_bytes()
+                assert daemon.mesh_name == "dome.stl"
+                assert (tmp_path / "state" / "meshes" / "dome.stl").read_bytes() == MESH.read_bytes()
                 await page.wait_for_function(
-                    "() => document.getElementById('job-mesh').textContent.startsWith('wedge10.stl')", timeout=5_000)
+                    "() => document.getElementById('job-mesh').textContent.startsWith('dome.stl')", timeout=5_000)
                 await page.screenshot(path=str(ARTIFACTS / "dashboard.png"), full_page=True)
 
                 # the API goes away and comes back on the same port: the page reconnects itself

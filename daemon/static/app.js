@@ -309,7 +309,10 @@ function drawLayer() {
   if (!isFinite(x0)) { ctx.fillStyle = "#9aa3ad"; ctx.fillText("layer has no extrusion", 10, 20); return; }
   let maxd = 0;
   for (const row of d.delta || []) for (const v of row) if (isFinite(v)) maxd = Math.max(maxd, Math.abs(v));
-  const range = d.height ? d.height / 2 : Math.max(maxd, 0.05);
+  // the scale spans what anti-aliasing can do, +-h/2, when the layer height is known
+  const last = (state.status && state.status.last_layer) || {};
+  const layerH = d.height || (d.stats && d.stats.height) || last.height;
+  const range = layerH ? layerH / 2 : Math.max(maxd, 0.05);
   const pad = 10, span = Math.max(x1 - x0, y1 - y0, 1e-6);
   const s = Math.min(w - 2 * pad, h - 2 * pad) / span;
   const ox = (w - (x1 - x0) * s) / 2, oy = (h - (y1 - y0) * s) / 2;
