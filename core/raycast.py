@@ -38,6 +38,8 @@ def _check_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np
         raise SublayerError(f"mesh: vertices must have shape (V, 3), got {v.shape}")
     if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
         raise SublayerError(f"mesh: faces must be integers of shape (F, 3), got {f.dtype} {f.shape}")
+    if len(f) == 0:
+        raise SublayerError("mesh: no triangles")
     if not np.isfinite(v).all():
         raise SublayerError("mesh: vertices contain nan or inf")
     if len(f) and (f.min() < 0 or f.max() >= len(v)):

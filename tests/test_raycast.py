@@ -259,6 +259,8 @@ def test_bad_input_raises_one_line_errors():
         Caster(m.vertices, m.faces, backend="cuda")
     with pytest.raises(SublayerError, match="vertices"):
         Caster(m.vertices[:, :2], m.faces)
+    with pytest.raises(SublayerError, match="no triangles"):
+        Caster(np.zeros((0, 3)), np.zeros((0, 3), dtype=int))
     with pytest.raises(SublayerError, match="out of range"):
         Caster(m.vertices, m.faces + len(m.vertices))
     c = caster("shelf", "numpy")
