@@ -49,28 +49,32 @@ def table1(tmp: str) -> list[str]:
         thin = FIX / "gcode" / f"{model}_h0.2_prusa_rel.gcode"
         mesh_path = FIX / "meshes" / mesh_name
         aa = os.path.join(tmp, f"{model}_h0.6_antialiased.gcode")
+        aa_flat = os.path.join(tmp, f"{model}_h0.6_antialiased_noreorder.gcode")
         t0 = time.perf_counter()
         process_file(str(flat), str(mesh_path), aa)
         t_proc = time.perf_counter() - t0
+        process_file(str(flat), str(mesh_path), aa_flat, reorder=False)
         mesh, _ = load_mesh(str(mesh_path))
-        progs = [load_program(str(p)) for p in (flat, aa, thin)]
+        progs = [load_program(str(p)) for p in (flat, aa, thin, aa_flat)]
         ev = evaluate_programs(mesh, progs, defaults())
         base = ev.files[0]
         base_ref = base.time_slicer
-        for label, f in zip(("flat h=0.6", "anti-aliased h=0.6", "flat h/3=0.2"), ev.files):
+        labels = ("flat h=0.6", "anti-aliased h=0.6", "flat h/3=0.2", "anti-aliased h=0.6, no reordering")
+        for label, f in zip(labels, ev.files):
             b = f.bands
-            ref = f"{f.time_slicer / base_ref:.3f}" if f.time_slicer and base_ref and label != "anti-aliased h=0.6" else "-"
+            ref = f"{f.time_slicer / base_ref:.3f}" if f.time_slicer and base_ref and "anti" not in label else "-"
             pd = "-" if f.ploughs is None else f"{f.ploughs} / {f.drags}"
             rows.append(f"| {model} | {label} | {f.layers} | {f.time:.0f} s | {f.time / base.time:.3f} ({ref}) | "
                         f"{_mm(b['0-5'])} | {_mm(b['5-15'])} | {_under15(f):.3f} | {_mm(b['15-30'])} | {_mm(b['top'])} | {pd} |")
-        flat_f, aa_f, thin_f = ev.files
+        flat_f, aa_f, thin_f, noreorder_f = ev.files
         ratio = aa_f.time / flat_f.time
         ok_t = ratio <= 1.06
         ok_e = _under15(aa_f) <= _under15(thin_f)
         verdicts.append(f"{model}: anti-aliased/flat time {ratio:.3f} ({'meets' if ok_t else 'misses'} <= 1.06), "
                         f"flat h/3 / flat time {thin_f.time / flat_f.time:.3f}; error < 15 deg: anti-aliased "
                         f"{_under15(aa_f):.3f} vs flat h/3 {_under15(thin_f):.3f} mm ({'meets' if ok_e else 'misses'}); "
-                        f"process {t_proc:.2f} s")
+                        f"without reordering: time {noreorder_f.time / flat_f.time:.3f}, error < 15 deg "
+                        f"{_under15(noreorder_f):.3f} mm; process {t_proc:.2f} s")
     return rows + [""] + verdicts
 
 
