@@ -7,12 +7,13 @@ not change is written back byte-identical.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Iterable, Sequence
 
 import numpy as np
 
+from . import gcode_scan
 from .errors import GcodeError
 
 # Line kinds.
@@ -118,13 +119,49 @@ def _role_key(label: str) -> str:
     return label.strip().lower()
 
 
+_COMMENT = re.compile(r";[^\n]*")
+_BULK_MIN = 200   # below this many lines the per-line parser beats the vectorised set-up (measured)
+
+
 def parse(text: str | Sequence[str], name: str = "<gcode>", start: State | None = None,
           strict: bool = False) -> Program:
     """Parse G-code text (or a list of lines) into a Program.
 
     With strict=True, input that is not G-code at all (binary data, no command in the file) is
     an error; a filter of a live stream uses strict=False and lets everything through.
+
+    Whole files go through the vectorised parser; a single line (the live stream feeds one at a
+    time) through a scalar path; text the vectorised parser does not model (N..*checksum
+    wrappers, parenthesis comments, non-ASCII code) through the per-line reference. All three
+    give identical Programs.
     """
+    joined = None
+    if isinstance(text, str):
+        lines, crlf = split_lines(text)
+        joined = text
+    else:
+        lines = list(text)
+        crlf = bool(lines) and lines[0].endswith("\r")
+    if strict:
+        _check_is_gcode(lines, name)
+    n = len(lines)
+    if n == 1:
+        return _parse_one(lines[0], crlf, name, start)
+    if n >= _BULK_MIN:
+        if joined is None:
+            joined = "\n".join(lines)
+            if joined.count("\n") != n - 1:      # a "line" with a newline inside
+                joined = None
+        if joined is not None:
+            prog = _parse_bulk(lines, joined, crlf, name, start)
+            if prog is not None:
+                return prog
+    return _parse_lines(lines, crlf, name, start)
+
+
+def _parse_reference(text: str | Sequence[str], name: str = "<gcode>", start: State | None = None,
+                     strict: bool = False) -> Program:
+    """The per-line parser on any input: the semantics the faster paths reproduce."""
     if isinstance(text, str):
         lines, crlf = split_lines(text)
     else:
@@ -132,8 +169,162 @@ def parse(text: str | Sequence[str], name: str = "<gcode>", start: State | None 
         crlf = bool(lines) and lines[0].endswith("\r")
     if strict:
         _check_is_gcode(lines, name)
-    st = replace(start) if start is not None else State()
-    first = replace(st)
+    return _parse_lines(lines, crlf, name, start)
+
+
+def _copy_state(st: State | None) -> State:
+    if st is None:
+        return State()
+    out = object.__new__(State)     # dataclasses.replace costs ~10x more, per streamed line
+    out.__dict__.update(st.__dict__)
+    return out
+
+
+class _Comments:
+    """Roles, layer marks and header hints, from the comment part of each line in order."""
+
+    def __init__(self, start_role: str) -> None:
+        self.roles: list[str] = [""]
+        self.index = {"": 0}
+        if start_role not in self.index:
+            self.index[start_role] = len(self.roles)
+            self.roles.append(start_role)
+        self.cur = self.index[start_role]
+        self.hints: dict = {}
+        self.marks: list[int] = []
+        self.changes: list[tuple[int, int]] = []    # (line, role) where a ;TYPE: comment sets it
+
+    def take(self, i: int, comment: str) -> None:
+        if comment.startswith(";TYPE:") or comment.startswith("; TYPE:"):
+            m = _TYPE.match(comment)
+            if m:
+                key = _role_key(m.group(1))
+                if key not in self.index:
+                    self.index[key] = len(self.roles)
+                    self.roles.append(key)
+                self.cur = self.index[key]
+                self.changes.append((i, self.cur))
+        elif comment.startswith(";LAYER_CHANGE") or comment.startswith(";LAYER:"):
+            self.marks.append(i)
+        elif comment.startswith("; ") and "=" in comment or comment.startswith(";Layer height"):
+            m = _HEADER_NUM.match(comment)
+            if m:
+                self.hints.setdefault(m.group(1).lower().replace(" ", "_"), float(m.group(2)))
+            else:
+                m = _TIME.match(comment)
+                if m:
+                    self.hints.setdefault("estimated_time", m.group(1).strip())
+
+
+class _Machine:
+    """The machine state the per-line parser walks, one `step` per line."""
+
+    __slots__ = ("name", "x", "y", "z", "e", "et", "f", "rel", "relxyz", "inch", "fw",
+                 "warned_g91", "warnings")
+
+    def __init__(self, st: State, name: str) -> None:
+        self.name = name
+        self.x, self.y, self.z, self.e, self.et, self.f = st.x, st.y, st.z, st.e, st.e_total, st.f
+        self.rel, self.relxyz, self.inch, self.fw = st.rel_e, st.rel_xyz, st.inch, st.fw_retracted
+        self.warned_g91 = False
+        self.warnings: list[str] = []
+
+    def state(self, role: str) -> State:
+        return State(self.x, self.y, self.z, self.e, self.et, self.f, self.rel, self.relxyz,
+                     self.inch, role, self.fw)
+
+    def _set_xyz(self, words: dict, scale: float) -> None:
+        if "X" in words:
+            self.x = float(words["X"]) * scale
+        if "Y" in words:
+            self.y = float(words["Y"]) * scale
+        if "Z" in words:
+            self.z = float(words["Z"]) * scale
+
+    def step(self, i: int, code: str) -> tuple[int, bool, bool, float]:
+        """Apply the code part of line i; returns (kind, has E, has Z, extrusion)."""
+        if not code or code.isspace():
+            return OTHER, False, False, 0.0
+        code = code_part(code)
+        c0 = code[:1]
+        k, has_e, has_z, de = OTHER, False, False, 0.0
+        if c0 == "G":
+            words = dict(_WORD.findall(code))
+            g = words.get("G", "")
+            try:
+                gnum = float(g) if g else -1.0
+            except ValueError:
+                gnum = -1.0
+            if gnum in (0.0, 1.0, 2.0, 3.0):
+                k = MOVE if gnum < 2 else ARC
+                scale = 25.4 if self.inch else 1.0
+                if self.relxyz:
+                    if not self.warned_g91:
+                        self.warnings.append(f"{self.name}:{i + 1}: relative XYZ (G91) moves: layers with them pass through unmodified")
+                        self.warned_g91 = True
+                    self.x += float(words.get("X", 0)) * scale
+                    self.y += float(words.get("Y", 0)) * scale
+                    if "Z" in words:
+                        self.z += float(words["Z"]) * scale
+                else:
+                    self._set_xyz(words, scale)
+                has_z = "Z" in words
+                if "E" in words:
+                    has_e = True
+                    v = float(words["E"]) * scale
+                    de = v if self.rel else v - self.e
+                    self.e = self.e + v if self.rel else v
+                    self.et += de
+                if "F" in words:
+                    self.f = float(words["F"]) * scale
+            elif gnum == 92.0:
+                k = SETPOS
+                scale = 25.4 if self.inch else 1.0
+                self._set_xyz(words, scale)
+                if "E" in words:
+                    self.e = float(words["E"]) * scale
+                    has_e = True
+            elif gnum == 90.0:
+                # Marlin: G90/G91 switch E too; M82/M83 afterwards override E alone.
+                self.relxyz = False
+                self.rel = False
+            elif gnum == 91.0:
+                self.relxyz = True
+                self.rel = True
+            elif gnum == 10.0 and "P" not in words and "L" not in words:
+                k = FW_RETRACT
+                self.fw = True
+            elif gnum == 11.0:
+                k = FW_UNRETRACT
+                self.fw = False
+            elif gnum == 20.0:
+                self.inch = True
+                self.warnings.append(f"{self.name}:{i + 1}: inch units (G20): layers after it pass through unmodified")
+            elif gnum == 21.0:
+                self.inch = False
+            elif gnum == 28.0:
+                k = HOME
+                # Homing puts axes at their endstops: a position we can only know as "lost"
+                # for X/Y; slicers always move explicitly afterwards.
+                axes = [a for a in "XYZ" if a in words] or ["X", "Y", "Z"]
+                if "Z" in axes:
+                    self.z = 0.0
+                if "X" in axes:
+                    self.x = 0.0
+                if "Y" in axes:
+                    self.y = 0.0
+        elif c0 == "M":
+            if code.startswith("M82") and not code[3:4].isdigit():
+                self.rel = False
+            elif code.startswith("M83") and not code[3:4].isdigit():
+                self.rel = True
+        return k, has_e, has_z, de
+
+
+def _parse_lines(lines: list[str], crlf: bool, name: str, start: State | None) -> Program:
+    """The reference: one line at a time through the machine."""
+    st = _copy_state(start)
+    first = _copy_state(st)
     n = len(lines)
     kind = np.zeros(n, np.int8)
     xyz = np.empty((n, 3))
@@ -145,141 +336,137 @@ def parse(text: str | Sequence[str], name: str = "<gcode>", start: State | None 
     rel_e = np.zeros(n, bool)
     unsafe = np.zeros(n, bool)
     role = np.zeros(n, np.int16)
-    roles: list[str] = [""]
-    role_index = {"": 0}
-    cur_role = role_index.setdefault(st.role, len(roles))
-    if cur_role == len(roles):
-        roles.append(st.role)
-    hints: dict = {}
-    marks: list[int] = []
-    warnings: list[str] = []
-    x, y, z, e, et, fr = st.x, st.y, st.z, st.e, st.e_total, st.f
-    rel, relxyz, inch, lost = st.rel_e, st.rel_xyz, st.inch, False
-    fw = st.fw_retracted
-    warned_g91 = False
-
+    com = _Comments(st.role)
+    m = _Machine(st, name)
     for i, raw in enumerate(lines):
         semi = raw.find(";")
         if semi >= 0:
-            comment = raw[semi:]
-            if comment.startswith(";TYPE:") or comment.startswith("; TYPE:"):
-                m = _TYPE.match(comment)
-                if m:
-                    key = _role_key(m.group(1))
-                    if key not in role_index:
-                        role_index[key] = len(roles)
-                        roles.append(key)
-                    cur_role = role_index[key]
-            elif comment.startswith(";LAYER_CHANGE") or comment.startswith(";LAYER:"):
-                marks.append(i)
-            elif comment.startswith("; ") and "=" in comment or comment.startswith(";Layer height"):
-                m = _HEADER_NUM.match(comment)
-                if m:
-                    hints.setdefault(m.group(1).lower().replace(" ", "_"), float(m.group(2)))
-                else:
-                    m = _TIME.match(comment)
-                    if m:
-                        hints.setdefault("estimated_time", m.group(1).strip())
-        code = raw if semi < 0 else raw[:semi]
-        k = OTHER
-        if code and not code.isspace():
-            code = code_part(code)
-            c0 = code[:1]
-            if c0 == "G":
-                words = dict(_WORD.findall(code))
-                g = words.get("G", "")
-                try:
-                    gnum = float(g) if g else -1.0
-                except ValueError:
-                    gnum = -1.0
-                if gnum in (0.0, 1.0, 2.0, 3.0):
-                    k = MOVE if gnum < 2 else ARC
-                    scale = 25.4 if inch else 1.0
-                    if relxyz:
-                        if not warned_g91:
-                            warnings.append(f"{name}:{i + 1}: relative XYZ (G91) moves: layers with them pass through unmodified")
-                            warned_g91 = True
-                        x += float(words.get("X", 0)) * scale
-                        y += float(words.get("Y", 0)) * scale
-                        if "Z" in words:
-                            z += float(words["Z"]) * scale
-                    else:
-                        if "X" in words:
-                            x = float(words["X"]) * scale
-                        if "Y" in words:
-                            y = float(words["Y"]) * scale
-                        if "Z" in words:
-                            z = float(words["Z"]) * scale
-                    if "Z" in words:
-                        has_z[i] = True
-                    if "E" in words:
-                        has_e[i] = True
-                        v = float(words["E"]) * scale
-                        d = v if rel else v - e
-                        e = e + v if rel else v
-                        de[i] = d
-                        et += d
-                    if "F" in words:
-                        fr = float(words["F"]) * scale
-                    unsafe[i] = relxyz or inch or lost
-                elif gnum == 92.0:
-                    k = SETPOS
-                    scale = 25.4 if inch else 1.0
-                    if "X" in words:
-                        x = float(words["X"]) * scale
-                    if "Y" in words:
-                        y = float(words["Y"]) * scale
-                    if "Z" in words:
-                        z = float(words["Z"]) * scale
-                    if "E" in words:
-                        e = float(words["E"]) * scale
-                        has_e[i] = True
-                elif gnum == 90.0:
-                    # Marlin: G90/G91 switch E too; M82/M83 afterwards override E alone.
-                    relxyz = False
-                    rel = False
-                elif gnum == 91.0:
-                    relxyz = True
-                    rel = True
-                elif gnum == 10.0 and "P" not in words and "L" not in words:
-                    k = FW_RETRACT
-                    fw = True
-                elif gnum == 11.0:
-                    k = FW_UNRETRACT
-                    fw = False
-                elif gnum == 20.0:
-                    inch = True
-                    warnings.append(f"{name}:{i + 1}: inch units (G20): layers after it pass through unmodified")
-                elif gnum == 21.0:
-                    inch = False
-                elif gnum == 28.0:
-                    k = HOME
-                    # Homing puts axes at their endstops: a position we can only know as "lost"
-                    # for X/Y; slicers always move explicitly afterwards.
-                    axes = [a for a in "XYZ" if a in words] or ["X", "Y", "Z"]
-                    if "Z" in axes:
-                        z = 0.0
-                    if "X" in axes:
-                        x = 0.0
-                    if "Y" in axes:
-                        y = 0.0
-            elif c0 == "M":
-                if code.startswith("M82") and not code[3:4].isdigit():
-                    rel = False
-                elif code.startswith("M83") and not code[3:4].isdigit():
-                    rel = True
-        kind[i] = k
-        xyz[i, 0], xyz[i, 1], xyz[i, 2] = x, y, z
-        e_file[i] = e
-        f[i] = fr
-        rel_e[i] = rel
-        role[i] = cur_role
-        if relxyz or inch:
-            unsafe[i] = True
-
-    end = State(x, y, z, e, et, fr, rel, relxyz, inch, roles[cur_role], fw)
+            com.take(i, raw[semi:])
+        kind[i], has_e[i], has_z[i], de[i] = m.step(i, raw if semi < 0 else raw[:semi])
+        xyz[i, 0], xyz[i, 1], xyz[i, 2] = m.x, m.y, m.z
+        e_file[i] = m.e
+        f[i] = m.f
+        rel_e[i] = m.rel
+        role[i] = com.cur
+        unsafe[i] = m.relxyz or m.inch
     return Program(name, lines, kind, xyz, de, e_file, f, has_e, has_z, rel_e, unsafe, role,
-                   roles, first, end, hints, np.asarray(marks, np.int64), warnings, crlf)
+                   com.roles, first, m.state(com.roles[com.cur]), com.hints,
+                   np.asarray(com.marks, np.int64), m.warnings, crlf)
+
+
+def _parse_one(line: str, crlf: bool, name: str, start: State | None) -> Program:
+    """One line (the live stream's case): the machine once, then the arrays of length one as
+    views of three small buffers (array creation, not parsing, dominates at this size)."""
+    st = _copy_state(start)
+    first = _copy_state(st)
+    com = _Comments(st.role)
+    m = _Machine(st, name)
+    semi = line.find(";")
+    if semi >= 0:
+        com.take(0, line[semi:])
+    k, he, hz, d = m.step(0, line if semi < 0 else line[:semi])
+    num = np.array([m.x, m.y, m.z, d, m.e, m.f, st.x, st.y, st.z])
+    flags = np.array([he, hz, m.rel, m.relxyz or m.inch])
+    prog = Program(name, [line], np.array([k], np.int8), num[0:3].reshape(1, 3), num[3:4], num[4:5],
+                   num[5:6], flags[0:1], flags[1:2], flags[2:3], flags[3:4],
+                   np.array([com.cur], np.int16), com.roles, first, m.state(com.roles[com.cur]),
+                   com.hints, np.asarray(com.marks, np.int64), m.warnings, crlf)
+    # The stream asks every line whether it extrudes: answer from the scalars (Program's
+    # cached properties read these; with plain properties the entries are simply unused).
+    dx, dy = m.x - st.x, m.y - st.y
+    prog.__dict__["start_xyz"] = num[6:9].reshape(1, 3)
+    prog.__dict__["extruding"] = np.array([k in (MOVE, ARC) and d > 1e-9 and dx * dx + dy * dy > 1e-12])
+    return prog
+
+
+def _comment_lines(text: str) -> np.ndarray:
+    """Lines that hold a ';' (byte offsets differ from str offsets, newlines count the same)."""
+    b = np.frombuffer(text.encode("utf-8", "surrogatepass"), np.uint8)
+    semis = np.flatnonzero(b == 59)
+    if not len(semis):
+        return semis
+    return np.unique(np.searchsorted(np.flatnonzero(b == 10), semis))
+
+
+def _parse_bulk(lines: list[str], text: str, crlf: bool, name: str, start: State | None) -> Program | None:
+    """The whole file at once: words by one vectorised scan, machine state by forward fill and
+    in-order sums over the lines that change it. None when the text needs the per-line parser."""
+    code = _COMMENT.sub("", text)
+    if "*" in code or "(" in code:         # checksums, (comments): code_part's business
+        return None
+    sc = gcode_scan.scan(code.upper())
+    n = len(lines)
+    if sc is None or sc.n_lines != n or np.any(sc.first == 78):   # 78: "N" line numbers
+        return None
+    st = _copy_state(start)
+    first = _copy_state(st)
+    w = gcode_scan.last_words(sc, "GXYZEFPL")
+    g = np.where((sc.first == 71) & w["G"][0], w["G"][1], -1.0)
+    move, arc = (g == 0) | (g == 1), (g == 2) | (g == 3)
+    mv = move | arc
+    setpos, home = g == 92, g == 28
+    g90, g91, g20, g21 = g == 90, g == 91, g == 20, g == 21
+    fw_r = (g == 10) & ~w["P"][0] & ~w["L"][0]
+    fw_u = g == 11
+    b, fp = sc.buf, sc.first_pos
+    m8 = (sc.first == 77) & (b[fp + 1] == 56) & ~((b[fp + 3] >= 48) & (b[fp + 3] <= 57))
+    m82, m83 = m8 & (b[fp + 2] == 50), m8 & (b[fp + 2] == 51)
+
+    ffill, accumulate = gcode_scan.ffill, gcode_scan.accumulate
+    inch = ffill(n, g20 | g21, g20, st.inch)               # modes in force after each line
+    relxyz = ffill(n, g90 | g91, g91, st.rel_xyz)
+    rel = ffill(n, g90 | g91 | m82 | m83, g91 | m83, st.rel_e)
+    scale = np.where(inch, 25.4, 1.0)
+    rel_mv, abs_mv = mv & relxyz, mv & ~relxyz
+    home_all = home & ~(w["X"][0] | w["Y"][0] | w["Z"][0])
+    axes = []
+    for c, v0 in (("X", st.x), ("Y", st.y), ("Z", st.z)):
+        has, val = w[c]
+        homed = home & (has | home_all)
+        sets = ((abs_mv | setpos) & has) | homed
+        incs = rel_mv & has if c == "Z" else rel_mv      # G91 adds X0/Y0 when absent, like the loop
+        axes.append(accumulate(n, sets, incs, np.where(homed, 0.0, val * scale), v0))
+    has_e_word, e_val = w["E"]
+    ev = e_val * scale
+    e_mv = mv & has_e_word
+    e_rel, e_abs = e_mv & rel, e_mv & ~rel
+    e_file = accumulate(n, e_abs | (setpos & has_e_word), e_rel, ev, st.e)
+    e_prev = np.concatenate([[st.e], e_file[:-1]])
+    de = np.where(e_rel, ev, np.where(e_abs, ev - e_prev, 0.0))
+    et = float(np.cumsum(np.concatenate([[st.e_total], de[e_mv]]))[-1])
+    f = ffill(n, mv & w["F"][0], w["F"][1] * scale, st.f)
+
+    kind = np.zeros(n, np.int8)
+    for mask, k in ((move, MOVE), (arc, ARC), (setpos, SETPOS), (fw_r, FW_RETRACT),
+                    (fw_u, FW_UNRETRACT), (home, HOME)):
+        kind[mask] = k
+    fw_at = np.flatnonzero(fw_r | fw_u)
+    fw = bool(fw_r[fw_at[-1]]) if len(fw_at) else st.fw_retracted
+
+    com = _Comments(st.role)
+    for i in _comment_lines(text).tolist():
+        raw = lines[i]
+        com.take(i, raw[raw.find(";"):])
+    role_set = np.zeros(n, bool)
+    role_val = np.zeros(n, np.int16)
+    if com.changes:
+        at, ids = zip(*com.changes)
+        role_set[list(at)] = True
+        role_val[list(at)] = ids
+    role = ffill(n, role_set, role_val, np.int16(com.index[st.role]))
+
+    warnings = [(int(i), f"{name}:{i + 1}: inch units (G20): layers after it pass through unmodified")
+                for i in np.flatnonzero(g20)]
+    g91_at = np.flatnonzero(rel_mv)
+    if len(g91_at):
+        i = int(g91_at[0])
+        warnings.append((i, f"{name}:{i + 1}: relative XYZ (G91) moves: layers with them pass through unmodified"))
+    x, y, z = axes
+    end = State(float(x[-1]), float(y[-1]), float(z[-1]), float(e_file[-1]), et, float(f[-1]),
+                bool(rel[-1]), bool(relxyz[-1]), bool(inch[-1]), com.roles[com.cur], fw)
+    return Program(name, lines, kind, np.column_stack(axes), de, e_file, f, has_e_word & (e_mv | setpos),
+                   mv & w["Z"][0], rel, relxyz | inch, role, com.roles, first, end, com.hints,
+                   np.asarray(com.marks, np.int64), [m for _, m in sorted(warnings)], crlf)
 
 
 def _check_is_gcode(lines: list[str], name: str) -> None:
