@@ -489,6 +489,7 @@ def contour_theta(ps: PathSet, points: np.ndarray, w: float) -> np.ndarray:
         return out
     vx, ang = [], []
     for loop in loops:
+        loop = _densify(loop, w / 2)
         closed = np.linalg.norm(loop[0] - loop[-1]) < w
         pts = loop[:-1] if closed and len(loop) > 3 else loop
         prev = np.roll(pts, 1, axis=0)
@@ -511,6 +512,17 @@ def contour_theta(ps: PathSet, points: np.ndarray, w: float) -> np.ndarray:
         first = np.concatenate([[True], qi[1:] != qi[:-1]])
         out[qi[first]] = ang[pi[first]]
     return np.clip(out, 0.0, 2 * math.pi)
+
+
+def _densify(loop: np.ndarray, step: float) -> np.ndarray:
+    """The loop with points added every <= step (corners kept)."""
+    if len(loop) < 2:
+        return loop
+    a, b = loop[:-1], loop[1:]
+    n = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / step).astype(np.int64))
+    seg = np.repeat(np.arange(len(a)), n)
+    t = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) / n[seg]
+    return np.vstack([a[seg] + (b[seg] - a[seg]) * t[:, None], loop[-1:]])
 
 
 def _model_side(pts: np.ndarray, loops: list) -> float:
@@ -847,7 +859,8 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         # Split only where either order would plough by more than the tolerance (against
         # touched and untouched neighbours); order by anything beyond half of it.
         un = pin[~ps.touched[pin]]
-        runs = split_all(ps, tin, params, 2 * band, fixed=un)
+        runs = split_all(ps, tin, params, float(cfg.get("_split_f", 2.0)) * band, fixed=un,
+                         rounds=int(cfg.get("_rounds", 2)))
         fixed_runs = _whole(ps, un)
         nT = len(runs)
         allp, pmap = _pieces(ps, runs + fixed_runs)

@@ -69,12 +69,15 @@ def _infer(program: Program) -> Retraction:
         ln = np.linalg.norm(p1[trav, :2] - p0[trav, :2], axis=1)
         if not min_travel and retracted.any():
             min_travel = float(ln[retracted].min()) * 0.999
-        # Z-hop: retracted travels above the Z of the last extrusion before them.
+        # Z-hop: retracted travels above the Z of the extrusions before and after them (a
+        # layer change is above the one before only).
         ext = np.nonzero(program.extruding)[0]
         if len(ext) and retracted.any():
-            j = np.searchsorted(ext, trav[retracted]) - 1
-            good = j >= 0
-            dz = p0[trav[retracted][good], 2] - p1[ext[j[good]], 2]
+            tr = trav[retracted]
+            j = np.searchsorted(ext, tr) - 1
+            good = (j >= 0) & (j + 1 < len(ext))
+            tr, j = tr[good], j[good]
+            dz = np.minimum(p0[tr, 2] - p1[ext[j], 2], p0[tr, 2] - p1[ext[j + 1], 2])
             lifted = dz[(dz > 1e-3) & (dz < 5.0)]
             if len(lifted) > 0.5 * max(1, len(dz)):
                 hop = float(np.median(lifted))

@@ -1,0 +1,89 @@
+"""core.interference: the nozzle checker on hand-made G-code, the slicer's own files, and the
+`sublayer check` command."""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from sublayer.core.antialias import Params
+from sublayer.core.gcode import parse
+from sublayer.core.interference import check_program, eps, surface_height
+from sublayer.daemon.cli import main
+
+ROOT = Path(__file__).resolve().parent.parent
+GCODE = ROOT / "fixtures" / "gcode"
+P = Params()          # w 0.8, tau 1.25, alpha 45
+
+
+def _layer(lines: list[str]) -> str:
+    return "\n".join(["G90", "M83", "G1 Z0.6 F600", *lines])
+
+
+def test_eps_is_the_papers_formula():
+    assert eps(0.8, 1.25, 45, 0.6) == pytest.approx((1.25 + 0.8) / 2 + 0.6 / math.tan(math.radians(45)))
+    # The nozzle's surface: flat out to tau/2 beyond the bead's near edge, then the cone.
+    assert surface_height(0.4 + 0.625, 0.8, 1.25, 45) == pytest.approx(0.0)
+    assert surface_height(0.4 + 0.625 + 0.3, 0.8, 1.25, 45) == pytest.approx(0.3)
+
+
+def test_lower_bead_after_higher_neighbour_is_a_plough_and_the_other_order_is_not():
+    high = ["G1 X0 Y0.8 F9000", "G1 Z0.75", "G1 X10 Y0.8 E1 F1200"]
+    low = ["G1 Z0.6", "G1 X0 Y0 F9000", "G1 X10 Y0 E1 F1200"]
+    bad = check_program(parse(_layer(high + low)), P, 0.02)
+    good = check_program(parse(_layer(["G1 X0 Y0 F9000", "G1 X10 Y0 E1 F1200"] +
+                                      ["G1 X0 Y0.8 F9000", "G1 Z0.75", "G1 X10 Y0.8 E1 F1200"])), P, 0.02)
+    assert bad["ploughs"] > 0.8 * 10 / (P.w / 2)       # nearly every sample of the low bead
+    assert bad["plough_max"] == pytest.approx(0.15, abs=1e-6)
+    assert good["ploughs"] == 0
+    # Below the tolerance nothing counts.
+    assert check_program(parse(_layer(high + low)), P, 0.2)["ploughs"] == 0
+
+
+def test_the_cone_clears_a_bead_that_is_far_enough():
+    # 0.1 mm higher bead 1.6 mm away: its near edge is 1.2 mm out, the cone is 0.575 mm up there.
+    lines = ["G1 X0 Y1.6 F9000", "G1 Z0.7", "G1 X10 Y1.6 E1 F1200", "G1 Z0.6", "G1 X0 Y0 F9000",
+             "G1 X10 Y0 E1 F1200"]
+    assert check_program(parse(_layer(lines)), P, 0.02)["ploughs"] == 0
+    near = [l.replace("Y1.6", "Y0.9") for l in lines]
+    assert check_program(parse(_layer(near)), P, 0.02)["ploughs"] > 0
+
+
+def test_travel_through_a_raised_bead_is_a_drag_and_a_lifted_one_is_not():
+    bead = ["G1 X5 Y-5 F9000", "G1 Z0.9", "G1 X5 Y5 E1 F1200", "G1 Z1.2", "G1 X0 Y6 F9000",
+            "G1 X0 Y0"]
+    low = check_program(parse(_layer(bead + ["G1 Z0.6", "G1 X10 Y0 F9000"])), P, 0.02)
+    lifted = check_program(parse(_layer(bead + ["G1 X10 Y0 F9000", "G1 Z0.6"])), P, 0.02)
+    assert low["drags"] > 0 and low["drag_max"] == pytest.approx(0.3, abs=1e-6)
+    assert lifted["drags"] == 0
+
+
+def test_a_path_going_downhill_does_not_plough_itself():
+    # One strand falling 0.2 mm over 2 mm: the nozzle passes over what it just laid.
+    lines = ["G1 Z0.8", "G1 X0 Y0 F9000", "G1 X1 Y0 Z0.7 E0.1 F1200", "G1 X2 Y0 Z0.6 E0.1"]
+    assert check_program(parse(_layer(lines)), P, 0.02)["ploughs"] == 0
+
+
+@pytest.mark.parametrize("name", ["wedge10_h0.6_prusa_rel.gcode", "dome_h0.6_prusa_rel.gcode",
+                                  "wedge10_h0.6_cura_abs.gcode"])
+def test_flat_slicer_output_has_no_ploughs_or_drags(name):
+    r = check_program(parse((GCODE / name).read_text()), P, 0.02)
+    assert r["ext_samples"] > 1000 and r["travel_samples"] > 100
+    assert r["ploughs"] == 0 and r["drags"] == 0
+
+
+def test_sublayer_check_reports_and_fails_on_request(tmp_path, capsys):
+    f = tmp_path / "bad.gcode"
+    f.write_text(_layer(["G1 X0 Y0.8 F9000", "G1 Z0.75", "G1 X10 Y0.8 E1 F1200", "G1 Z0.6",
+                         "G1 X0 Y0 F9000", "G1 X10 Y0 E1 F1200"]))
+    assert main(["check", str(f)]) == 0
+    out = capsys.readouterr().out
+    assert "ploughs" in out and "drags" in out
+    assert main(["check", str(f), "--fail-on-plough"]) == 1
+    capsys.readouterr()
+    assert main(["check", str(f), "--json", "--tolerance", "0.5"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["ploughs"] == 0 and r["tolerance"] == 0.5
+    assert main(["check", str(tmp_path / "missing.gcode")]) == 2

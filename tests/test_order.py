@@ -1,0 +1,303 @@
+"""core.order: splitting, the height-constraint graph, cycles, the seam search and the plans it
+hands the writer. Real slicer output (fixtures/) for the shapes; hand-made layers (a height
+field instead of a mesh) for the corner cases; hypothesis for the graph properties."""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from sublayer.core import antialias, emit, layers as layers_mod, order, pipeline
+from sublayer.core import mesh as mesh_mod
+from sublayer.core.antialias import Params
+from sublayer.core.config import defaults
+from sublayer.core.gcode import State, parse
+from sublayer.core.interference import check_program
+
+ROOT = Path(__file__).resolve().parent.parent
+GCODE = ROOT / "fixtures" / "gcode"
+MESHES = ROOT / "fixtures" / "meshes"
+
+
+# ---- helpers --------------------------------------------------------------------------------
+
+class FieldCaster:
+    """A caster whose top surface is z + field(x, y): lets a test choose every vertex's height."""
+
+    def __init__(self, field):
+        self.field = field
+
+    def nearest(self, xy, z, lo, hi):
+        d = self.field(xy[:, 0], xy[:, 1])
+        return d, np.ones(len(d)), np.ones(len(d), bool)
+
+
+def gcode_layer(paths: list[np.ndarray], role: str = "Perimeter", z: float = 1.2) -> str:
+    """A two-layer file (layer 2 at z, h 0.6) whose second layer prints `paths` (XY polylines)."""
+    out = ["G90", "M83", "G92 E0", "G1 Z0.6 F600", "G1 X0 Y-5 F9000", "G1 X5 Y-5 E0.5 F1200",
+           f"G1 Z{z} F600"]
+    for p in paths:
+        out += ["G1 E-0.8 F2100", f"G1 X{p[0, 0]:.3f} Y{p[0, 1]:.3f} F9000", "G1 E0.8 F2100", f";TYPE:{role}"]
+        for q, r in zip(p[:-1], p[1:]):
+            out.append(f"G1 X{r[0]:.3f} Y{r[1]:.3f} E{0.05 * np.hypot(*(r - q)):.5f} F1200")
+    return "\n".join(out)
+
+
+def run_layer(text: str, field, cfg: dict | None = None, params: Params = Params(), reorder: bool = True):
+    program = parse(text)
+    lay = layers_mod.split(program)
+    k = len(lay) - 1
+    a, b = int(lay.start[k]), int(lay.stop[k])
+    ps = antialias.displace(program, a, b, float(lay.z[k]), float(lay.h[k]), FieldCaster(field), params)
+    if reorder:
+        plan, stats = order.order_layer(program, a, b, ps, params, dict(defaults()["order"], **(cfg or {})))
+    else:
+        plan, stats = emit.in_place_plan(ps, a, b), {}
+    lines, _ = emit.write_layer(program, a, b, ps, plan, params, emit.PrinterState())
+    start = State(*program.xyz[a - 1], e=program.e_file[a - 1], f=program.f[a - 1], rel_e=bool(program.rel_e[a - 1]))
+    return program, (a, b), ps, plan, stats, parse(lines, start=start)
+
+
+def ext_segments(program, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
+    sl = slice(a, b)
+    m = program.extruding[sl]
+    return program.start_xyz[sl][m, :2], program.xyz[sl][m, :2]
+
+
+def coverage(src, out) -> np.ndarray:
+    """For sample points inside every source extrusion segment: how many output extrusion
+    segments run through it (parallel, within 1 um)."""
+    sa, sb = src
+    oa, ob = out
+    fr = np.array([0.173, 0.4137, 0.791])
+    pts = (sa[:, None, :] + (sb - sa)[:, None, :] * fr[None, :, None]).reshape(-1, 2)
+    dirs = np.repeat((sb - sa) / np.linalg.norm(sb - sa, axis=1)[:, None], len(fr), axis=0)
+    ab = ob - oa
+    l2 = np.einsum("ij,ij->i", ab, ab)
+    t = np.einsum("pij,ij->pi", pts[:, None, :] - oa[None], ab) / l2[None]
+    foot = oa[None] + ab[None] * t[..., None]
+    dist = np.linalg.norm(pts[:, None, :] - foot, axis=2)
+    cross = np.abs(dirs[:, None, 0] * ab[None, :, 1] - dirs[:, None, 1] * ab[None, :, 0]) / np.sqrt(l2)[None]
+    on = (dist < 1e-3) & (t > 1e-6) & (t < 1 - 1e-6) & ((cross < 2e-2) | (l2[None] < 0.01))
+    return on.sum(axis=1)
+
+
+# ---- the fixtures: wedge, dome and roof (paths in both directions) ---------------------------
+
+SHAPES = {"wedge10": ("wedge10_h0.6_prusa_rel.gcode", "wedge10.stl"),
+          "dome": ("dome_h0.6_prusa_rel.gcode", "dome.stl"),
+          "roof": ("roof_h0.6_prusa_rel.gcode", "roof.stl")}
+
+
+@pytest.fixture(scope="module")
+def processed():
+    """Each shape processed with and without reordering (in memory), and the checker's counts."""
+    cfg = defaults()
+    out = {}
+    for name, (g, m) in SHAPES.items():
+        program = parse((GCODE / g).read_text())
+        lay = layers_mod.split(program)
+        params = pipeline.params_for(program, cfg)
+        mesh, _ = mesh_mod.load_mesh(str(MESHES / m))
+        placed = pipeline.place_for(program, lay, mesh, "none", params, g)
+        engine = pipeline.make_engine(placed.vertices, placed.faces, params, cfg)
+        res = {}
+        for reorder in (False, True):
+            lines, stats = pipeline.process_program(program, engine, reorder=reorder)
+            res[reorder] = (parse(lines), stats)
+        out[name] = (program, params, res, engine)
+    return out
+
+
+@pytest.mark.parametrize("name", list(SHAPES))
+def test_ordering_removes_ploughs(processed, name):
+    program, params, res, _ = processed[name]
+    before = check_program(res[False][0], params, 0.02)
+    after = check_program(res[True][0], params, 0.02)
+    print(name, "ploughs without reordering", before["ploughs"], "with", after["ploughs"])
+    assert before["ploughs"] > 100                     # in place, the anti-aliased layers plough
+    if name == "dome":
+        assert after["ploughs"] == 0 and after["drags"] == 0
+    else:
+        # Known gap: a residue of shallow ploughs (< 0.11 mm) where cycles had to be broken.
+        assert after["ploughs"] <= before["ploughs"] / 4
+    assert after["drags"] <= before["drags"] + 5
+    stats = res[True][1]
+    assert stats["subpaths"] >= stats["layers_touched"]
+    assert stats["seams_after"] >= 0 and stats["seams_before"] >= 0
+
+
+@pytest.mark.parametrize("name", ["wedge10", "roof"])
+def test_every_extrusion_segment_printed_exactly_once(processed, name):
+    program, params, _, engine = processed[name]
+    lay = layers_mod.split(program)
+    state = emit.PrinterState()
+    below = None
+    for k in range(1, len(lay)):
+        a, b = int(lay.start[k]), int(lay.stop[k])
+        start = State(*program.xyz[a - 1], e=program.e_file[a - 1], f=program.f[a - 1],
+                      rel_e=bool(program.rel_e[a - 1]))
+        res, state, below = engine.layer(program, a, b, float(lay.z[k]), float(lay.h[k]), state, below)
+        out = parse(res.lines, start=start)
+        src = ext_segments(program, a, b)
+        got = ext_segments(out, 0, len(out))
+        cov = coverage(src, got)
+        assert (cov == 1).all(), f"layer {k}: {np.bincount(cov)}"
+        ln_in = np.linalg.norm(src[1] - src[0], axis=1).sum()
+        ln_out = np.linalg.norm(got[1] - got[0], axis=1).sum()
+        assert ln_out == pytest.approx(ln_in, rel=1e-4)
+
+
+def test_untouched_lines_stay_byte_identical(processed):
+    program, _, res, _ = processed["wedge10"]
+    out_lines = set(res[True][0].lines)
+    lay = layers_mod.split(program)
+    # The first layer is never touched; every one of its lines is in the output verbatim.
+    for line in program.lines[: int(lay.stop[0])]:
+        assert line in out_lines
+
+
+# ---- a layer built to contain a cycle ------------------------------------------------------
+
+def _pinwheel_field(x, y):
+    """Three teeth around the triangle's centre: each edge rises along itself, so at every
+    corner the path ending there is higher than the one starting there."""
+    th = np.degrees(np.arctan2(y - 2.887, x - 5.0))
+    return -0.12 + 0.24 * np.mod((th + 30.0) / 120.0, 1.0)
+
+
+def _triangle() -> list[np.ndarray]:
+    v = np.array([[0.0, 0.0], [10.0, 0.0], [5.0, 8.660]])
+    out = []
+    for i in range(3):
+        p, q = v[i], v[(i + 1) % 3]
+        d = (q - p) / np.linalg.norm(q - p)
+        a, b = p + 0.5 * d, q - 0.5 * d
+        out.append(np.array([a + (b - a) * t for t in np.linspace(0, 1, 10)]))
+    return out
+
+
+def test_a_cycle_is_detected_broken_and_nothing_lost():
+    program, (a, b), ps, plan, stats, out = run_layer(gcode_layer(_triangle()), _pinwheel_field)
+    assert ps.touched.all()
+    assert stats["cycles_broken"] >= 1
+    cov = coverage(ext_segments(program, a, b), ext_segments(out, 0, len(out)))
+    assert (cov == 1).all()
+    # The graph functions themselves on the three paths: one cycle through all three.
+    runs = order.split_all(ps, np.arange(len(ps)), Params(), 0.02)
+    pieces, _ = order._pieces(ps, runs)
+    src, dst, _, w = order.constraint_edges(pieces, Params(), 0.01)
+    loops = order.sccs(len(pieces), src, dst)
+    assert loops and max(len(c) for c in loops) >= 3
+    h = np.array([pieces.xyz[pieces.path(j), 2].mean() for j in range(len(pieces))])
+    s2, d2, released = order.break_cycles(len(pieces), src, dst, h, w)
+    assert released >= 1 and not order.sccs(len(pieces), s2, d2)
+
+
+def test_a_downhill_zigzag_is_split_and_printed_uphill():
+    # Rectilinear lines along X, 0.8 mm apart, stepping down in Y while the surface falls in Y:
+    # in the slicer's order every line ploughs the one before.
+    lines = []
+    for i in range(8):
+        y = 8 - 0.8 * i
+        xs = (0.0, 8.0) if i % 2 == 0 else (8.0, 0.0)
+        lines += [(xs[0], y), (xs[1], y)]
+    zig = [np.array(lines)]
+    field = lambda x, y: -0.14 + 0.28 * (y / 8.0)
+    text = gcode_layer(zig, role="Top solid infill")
+    prog, _, _, _, _, out_in_place = run_layer(text, field, reorder=False)
+    prog, _, ps, plan, stats, out = run_layer(text, field)
+    p = Params()
+    assert check_program(out_in_place, p, 0.02)["ploughs"] > 50
+    assert check_program(out, p, 0.02)["ploughs"] == 0
+    assert stats["subpaths"] >= 8
+
+
+# ---- the search ----------------------------------------------------------------------------
+
+@st.composite
+def graphs(draw):
+    n = draw(st.integers(1, 12))
+    pts = draw(st.lists(st.tuples(st.floats(0, 30), st.floats(0, 30), st.floats(0, 30), st.floats(0, 30)),
+                        min_size=n, max_size=n))
+    pts = np.array(pts)
+    edges = draw(st.lists(st.tuples(st.integers(0, n - 1), st.integers(0, n - 1)), max_size=3 * n))
+    edges = [(u, v) for u, v in edges if u != v]
+    rev = np.array(draw(st.lists(st.booleans(), min_size=n, max_size=n)))
+    cost = np.array(draw(st.lists(st.floats(1.0, 2.0), min_size=2 * n, max_size=2 * n))).reshape(n, 2)
+    return pts[:, :2], pts[:, 2:], rev, cost, edges
+
+
+@settings(max_examples=60)
+@given(graphs())
+def test_search_orders_every_node_once_respecting_the_graph(g):
+    first, last, rev, cost, edges = g
+    n = len(first)
+    src = np.array([u for u, _ in edges], np.int64)
+    dst = np.array([v for _, v in edges], np.int64)
+    height = np.arange(n, dtype=float)[::-1]
+    s2, d2, released = order.break_cycles(n, src, dst, height)
+    kept = set(zip(s2.tolist(), d2.tolist()))
+    assert kept <= set(zip(src.tolist(), dst.tolist()))
+    if not order.sccs(n, src, dst):
+        assert released == 0 and len(kept) == len(set(edges))
+    assert not order.sccs(n, s2, d2)
+    res = order.search(first, last, rev, cost, s2, d2, np.zeros(2), np.zeros((0, 2)), 4.0, 0.05,
+                       max_expansions=200)
+    nodes = [j for j, _ in res.order]
+    assert sorted(nodes) == list(range(n))                       # none lost, none twice
+    where = {j: i for i, j in enumerate(nodes)}
+    assert all(where[u] < where[v] for u, v in kept)              # topological
+    assert all(rev[j] or not r for j, r in res.order)             # reversal only where allowed
+    assert res.cost <= res.greedy_cost + 1e-9                      # never worse than greedy
+
+
+def test_search_stops_on_its_budget_with_a_fake_clock():
+    rng = np.random.default_rng(3)
+    n = 60
+    first, last = rng.uniform(0, 100, (n, 2)), rng.uniform(0, 100, (n, 2))
+    cost = rng.uniform(1, 2, (n, 2))
+    ticks = iter(range(10 ** 6))
+    clock = lambda: float(next(ticks))            # one "second" per reading
+    res = order.search(first, last, np.ones(n, bool), cost, np.zeros(0, np.int64), np.zeros(0, np.int64),
+                       np.zeros(2), np.zeros((0, 2)), 3.2, 0.5, clock=clock)
+    assert not res.complete and res.expansions <= 32
+    res2 = order.search(first, last, np.ones(n, bool), cost, np.zeros(0, np.int64), np.zeros(0, np.int64),
+                        np.zeros(2), np.zeros((0, 2)), 3.2, 1e9, max_expansions=500)
+    assert res2.expansions <= 501 and res2.cost <= res2.greedy_cost
+
+
+def test_search_finds_the_zero_seam_chain():
+    # Four paths that chain end to start when taken in the order 2, 0, 3, 1.
+    first = np.array([[10.0, 0], [30, 0], [0, 0], [20, 0]])
+    last = np.array([[19.0, 0], [40, 0], [9, 0], [29, 0]])
+    res = order.search(first, last, np.zeros(4, bool), np.ones((4, 2)), np.zeros(0, np.int64),
+                       np.zeros(0, np.int64), np.array([0.0, 0.0]), np.zeros((0, 2)), 3.2, 1.0)
+    assert [j for j, _ in res.order] == [2, 0, 3, 1] and res.cost == 0.0
+
+
+def test_contour_angle_is_small_in_concave_corners():
+    # An L-shaped external perimeter, counter-clockwise: the inner corner opens least outward.
+    loop = np.array([[0, 0], [10, 0], [10, 5], [5, 5], [5, 10], [0, 10], [0, 0]], float)
+    xyz = np.column_stack([loop, np.zeros(len(loop))])
+    ps = antialias.PathSet(0.0, 0.6, np.zeros(1, np.int64), np.ones(1, np.int64), np.array([0, len(loop)]),
+                           xyz, np.zeros(len(loop)), np.zeros(len(loop)), np.zeros(len(loop)),
+                           np.ones(1, bool), ["external perimeter"])
+    th = order.contour_theta(ps, np.array([[5, 5], [10, 0], [5, 0], [3, 3]], float), 0.8)
+    assert th[0] == pytest.approx(math.pi / 2, abs=0.05)     # concave
+    assert th[1] == pytest.approx(3 * math.pi / 2, abs=0.05)  # convex
+    assert th[2] == pytest.approx(math.pi, abs=0.05)          # straight edge
+    assert th[3] == pytest.approx(2 * math.pi)                # inside, away from the contour
+
+
+def test_reversal_follows_the_role():
+    assert order.reversible("top solid infill", False)
+    assert order.reversible("skin", False)
+    assert not order.reversible("external perimeter", False)
+    assert order.reversible("external perimeter", True)
+    assert not order.reversible("", False)
