@@ -162,7 +162,7 @@ def split_paths(ps: PathSet, paths: np.ndarray, params: Params, band: float,
     piece of it would otherwise close a cycle through the neighbour's own order."""
     e = interference.eps(params.w, params.tau, params.alpha_deg, ps.h)
     own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
-    v, g, dz, d, t = interference_pairs(ps, paths, params, e, own, params.w / 2, ident, arc)
+    v, g, dz, d, t = interference_pairs(ps, paths, params, e, own, e / 2, ident, arc)
     off = ps.off
     path_of_v = np.repeat(np.arange(len(ps)), np.diff(off))
     vi = np.floor(v).astype(np.int64)
@@ -329,32 +329,6 @@ def sccs(n: int, src: np.ndarray, dst: np.ndarray) -> list[list[int]]:
     return out
 
 
-def cliff_cuts(pieces: PathSet, nodes: list[int], band: float) -> np.ndarray:
-    """For pieces caught in a cycle: a cut in the middle of each one's steepest height step, so
-    its high end and its low part can go to different places in the order."""
-    out = []
-    for j in nodes:
-        a, b = int(pieces.off[j]), int(pieces.off[j + 1])
-        z = pieces.xyz[a:b, 2]
-        if len(z) < 2 or z.max() - z.min() <= band:
-            continue
-        k = int(np.argmax(np.abs(np.diff(z))))
-        out.append(a + k + 0.5)
-    return np.asarray(out, float)
-
-
-def _at(path_of_v: np.ndarray, arc0: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Original path and arc length at fractional vertex positions."""
-    if len(pos) == 0:
-        return np.zeros(0, np.int64), np.zeros(0)
-    k0 = np.clip(np.floor(pos).astype(np.int64), 0, len(arc0) - 1)
-    k1 = np.minimum(k0 + 1, len(arc0) - 1)
-    fr = pos - k0
-    same = path_of_v[k1] == path_of_v[k0]
-    arc = np.where(same, arc0[k0] + (arc0[k1] - arc0[k0]) * fr, arc0[k0])
-    return path_of_v[k0], arc
-
-
 def _pieces(ps: PathSet, runs: list) -> tuple[PathSet, np.ndarray]:
     """A PathSet whose paths are the runs (path, a, b) of ps between fractional vertex
     positions a < b, with a vertex added where a run ends inside a segment; extrusion is shared
@@ -396,7 +370,7 @@ def constraint_edges(pieces: PathSet, params: Params, band: float):
     n = len(pieces)
     e = interference.eps(params.w, params.tau, params.alpha_deg, pieces.h)
     own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
-    v, g, dz, _, _ = interference_pairs(pieces, np.arange(n), params, e, own, params.w / 2)
+    v, g, dz, _, _ = interference_pairs(pieces, np.arange(n), params, e, own, e / 2)
     if n == 0 or len(v) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), 0, np.zeros(0)
     path_of_v = np.repeat(np.arange(n), np.diff(pieces.off))
@@ -808,6 +782,7 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
     Stats: subpaths, cycles_broken, seams_before, seams_after (ints), plus seams_greedy,
     edges and expansions for the benchmarks.
     """
+    t_start = clock()
     cfg = _cfg(order_cfg)
     D = float(cfg["seam_distance"]) * params.w
     band = float(cfg["plough_tolerance"]) / 2.0
@@ -821,9 +796,7 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
     first_v = ps.xyz[ps.off[:-1], :2]
     last_v = ps.xyz[np.maximum(ps.off[1:] - 1, 0), :2]
     theta_first = contour_theta(ps, first_v, params.w)
-    arc0 = _arc(ps)
     items: list = []
-    ordered: list = []             # (Split, SearchResult order) per block, in plan order
     blocks = _blocks(program, a, b)
     paths_in = [np.nonzero((ps.line_start >= s) & (ps.line_start < t))[0] for s, t in blocks]
     n_blocks_with = sum(1 for pin in paths_in if ps.touched[pin].any())
@@ -859,8 +832,7 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         # Split only where either order would plough by more than the tolerance (against
         # touched and untouched neighbours); order by anything beyond half of it.
         un = pin[~ps.touched[pin]]
-        runs = split_all(ps, tin, params, float(cfg.get("_split_f", 2.0)) * band, fixed=un,
-                         rounds=int(cfg.get("_rounds", 2)))
+        runs = split_all(ps, tin, params, 2 * band, fixed=un)
         fixed_runs = _whole(ps, un)
         nT = len(runs)
         allp, pmap = _pieces(ps, runs + fixed_runs)
@@ -889,7 +861,8 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         # The early group starts where the block's first extrusion would.
         fe = s + int(ext[0]) if len(ext) else s
         early_here = program.start_xyz[fe, :2]
-        share = deadline_share / max(1, n_blocks_with)
+        # The search gets what the budget has left after splitting (anytime: greedy at worst).
+        share = max(0.0, deadline_share - (clock() - t_start)) / max(1, n_blocks_with)
         groups = []
         for members, start_pt, made in ((np.nonzero(early)[0], early_here, np.zeros((0, 2))),
                                         (np.nonzero(~early)[0], here, made0)):

@@ -1,0 +1,115 @@
+"""Ordering benchmark: time per layer, seams, ploughs and drags on the Kitten and Benchy jobs.
+
+    .venv/bin/python bench/bench_order.py                 # every job found in bench/out/
+    .venv/bin/python bench/bench_order.py kitten60_h0.4   # jobs whose name contains this
+
+Jobs come from bench/make_jobs.py (bench/out/<mesh>.stl + <mesh>_h*_n*_prusa.gcode). Each job
+runs the same engine twice in one process, in place (no reordering) and ordered, and prints side
+by side: the ordering's time per layer (p50/p99/max against order.time_budget), the added time
+against the core stage (anti-aliasing), seams per layer for the slicer's order, the greedy start
+and the search's result, and the checker's ploughs and drags per 10k samples for both outputs
+(GCodeZAA, measured on a 60 mm dome: 120 / 1370 per 10k; target <= 5 / 5).
+"""
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+OUT = ROOT / "bench" / "out"
+
+
+def jobs(filters: list[str]) -> list[tuple[Path, Path]]:
+    found = []
+    for g in sorted(OUT.glob("*_prusa.gcode")):
+        mesh = OUT / (re.sub(r"_h[\d.]+_n[\d.]+_prusa$", "", g.stem) + ".stl")
+        if mesh.exists() and (not filters or any(f in g.name for f in filters)):
+            found.append((g, mesh))
+    return found
+
+
+def run_job(gcode: Path, mesh_path: Path) -> dict:
+    from sublayer.core import emit, layers as layers_mod, pipeline
+    from sublayer.core import mesh as mesh_mod
+    from sublayer.core.config import defaults
+    from sublayer.core.gcode import parse
+    from sublayer.core.interference import check_program
+
+    cfg = defaults()
+    program = parse(gcode.read_text(), name=gcode.name)
+    lay = layers_mod.split(program)
+    params = pipeline.params_for(program, cfg)
+    mesh, _ = mesh_mod.load_mesh(str(mesh_path))
+    placed = pipeline.place_for(program, lay, mesh, "none", params, gcode.name)
+    engine = pipeline.make_engine(placed.vertices, placed.faces, params, cfg)
+    res = {"layers": len(lay), "budget_ms": float(cfg["order"]["time_budget"])}
+    for reorder in (False, True):
+        t0 = time.perf_counter()
+        out: list[str] = []
+        per = []
+        state, below = emit.PrinterState(), None
+        for k in range(len(lay)):
+            a, b = int(lay.start[k]), int(lay.stop[k])
+            if k == 0 or not np.isfinite(lay.h[k]) or program.unsafe[a:b].any():
+                out.extend(program.lines[a:b])
+                below = None
+                continue
+            r, state, below = engine.layer(program, a, b, float(lay.z[k]), float(lay.h[k]), state, below, reorder)
+            out.extend(r.lines)
+            per.append(r.stats)
+        total = time.perf_counter() - t0
+        chk = check_program(parse(out), params, float(cfg["order"]["plough_tolerance"]))
+        res[reorder] = {"total": total, "per": per, "check": chk, "lines": len(out)}
+    return res
+
+
+def report(name: str, r: dict) -> list[str]:
+    a, o = r[False], r[True]
+    t_order = np.array([p.get("t_order", 0.0) for p in o["per"] if p.get("touched", 0)]) * 1e3
+    core = sum(p.get("t_antialias", 0.0) for p in a["per"])
+    added = o["total"] - a["total"]
+    touched = [p for p in o["per"] if p.get("touched", 0)]
+    sb = np.array([p.get("seams_before", 0) for p in touched])
+    sg = np.array([p.get("seams_greedy", 0) for p in touched])
+    sa = np.array([p.get("seams_after", 0) for p in touched])
+    ca, co = a["check"], o["check"]
+    rows = [
+        f"{name}: {r['layers']} layers, {len(touched)} reordered",
+        f"  order time per layer  p50 {np.percentile(t_order, 50):.1f} ms, p99 {np.percentile(t_order, 99):.1f} ms, "
+        f"max {t_order.max():.1f} ms (budget {r['budget_ms']:.0f} ms for the search)",
+        f"  time                  in place {a['total']:.2f} s, ordered {o['total']:.2f} s; added {added:.2f} s = "
+        f"{added / max(core, 1e-9):.2f} x the core stage (anti-alias {core:.2f} s); order alone {t_order.sum() / 1e3:.2f} s",
+        f"  subpaths              {sum(p.get('subpaths', 0) for p in touched):,} from "
+        f"{sum(p.get('touched', 0) for p in touched):,} touched paths; cycles broken {sum(p.get('cycles_broken', 0) for p in touched):,}",
+        f"  seams per layer       slicer order {sb.mean():.2f}, greedy {sg.mean():.2f}, search {sa.mean():.2f} "
+        f"(search/slicer {sa.sum() / max(1, sb.sum()):.2f}, search/greedy {sa.sum() / max(1, sg.sum()):.2f})",
+        f"  ploughs per 10k       in place {ca['ploughs_per_10k']:.1f}, ordered {co['ploughs_per_10k']:.1f} "
+        f"(ratio {co['ploughs_per_10k'] / max(ca['ploughs_per_10k'], 1e-9):.3f}; deepest {co['plough_max']:.3f} mm)",
+        f"  drags per 10k         in place {ca['drags_per_10k']:.1f}, ordered {co['drags_per_10k']:.1f} "
+        f"(deepest {co['drag_max']:.3f} mm)",
+        f"  lines                 in place {a['lines']:,}, ordered {o['lines']:,} ({o['lines'] / max(1, a['lines']):.2f} x)",
+    ]
+    return rows
+
+
+def main(argv: list[str]) -> int:
+    found = jobs(argv)
+    if not found:
+        print("no jobs in bench/out/: run bench/make_jobs.py first", file=sys.stderr)
+        return 1
+    cpu = subprocess.run(["sh", "-c", "lscpu | grep 'Model name'"], capture_output=True, text=True).stdout.strip()
+    print(f"machine: {os.cpu_count()} cores, {cpu.split(':', 1)[-1].strip()}")
+    for g, m in found:
+        r = run_job(g, m)
+        print("\n".join(report(g.stem, r)), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
