@@ -230,3 +230,15 @@ def test_one_line_equals_reference(text, start):
     fresh = gcode.Program(*[getattr(ref, f) for f in gcode.Program.__dataclass_fields__])
     assert np.array_equal(one.extruding, fresh.extruding)
     assert np.array_equal(one.start_xyz, fresh.start_xyz, equal_nan=True)
+
+
+@settings(max_examples=200)
+@given(st.lists(st.floats(-1e6, 1e6, allow_nan=False) | st.sampled_from([0.0, -0.0, -0.0004, 0.5, 2.5, 1e-9]),
+                max_size=40), st.sampled_from([0, 1, 3, 5]))
+def test_fmt_array_matches_fmt_of_rounded(values, digits):
+    """The writer's vectorised formatting: the same text as np.char.mod gave, value by value."""
+    r = np.round(np.asarray(values, float), digits)
+    r[r == 0] = 0.0
+    want = [s.rstrip("0").rstrip(".") if "." in s else s for s in np.char.mod(f"%.{digits}f", r).tolist()]
+    assert gcode.fmt_array(np.asarray(values, float), digits) == want
+    assert all(s == gcode.fmt(float(x), digits) for s, x in zip(want, r))
