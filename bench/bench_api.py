@@ -4,9 +4,10 @@ host -> printer stream.
 Four processes on real ptys, as in production: the instant-ok printer and the ping-pong host of
 bench_daemon.py, the daemon with its API, and a load process with 10 WebSocket clients (the
 dashboards) firing 1,000 GET /api/status from 10 concurrent connections. Each trial streams the
-job without pause; the host's rate while the load runs is compared with its rate in the quiet
-seconds just before and after, so drift of the shared machine cancels out. A control trial
-with nothing in the window shows the measurement's own noise.
+job without pause. Requests come in 0.5 s slices, on and off in turn, and the host's rate in the
+"on" slices is compared with the "off" slices between them, so drift of the shared machine
+cancels out; the WebSockets are compared with the quiet seconds before and after them. A control
+with empty slices shows the measurement's own noise.
 
     .venv/bin/python bench/bench_api.py [--trials 3] [--max-share 0.03]
 """
@@ -31,6 +32,7 @@ from bench_daemon import Host, daemon_config, job, numbered, start_printer  # no
 TOKEN = "bench-token"
 CLIENTS = 10
 REQUESTS = 1000
+SLICE = 0.5          # s, requests on / off in turn
 
 
 def free_port() -> int:
@@ -76,26 +78,54 @@ def run_load(port: int, go, done_q, n_ws: int, n_requests: int) -> None:
             readers = [asyncio.ensure_future(read(i, ws)) for i, ws in enumerate(sockets)]
             t_ws0 = time.monotonic()
 
+            # Requests come in slices, on and off in turn, so the stream's rate with and without
+            # them is measured interleaved; a slice ends only when its requests have answered.
+            on, state = asyncio.Event(), {"inflight": 0, "done": False}
+            slices: dict[str, list] = {"on": [], "off": []}
+
+            async def toggle(cycles: int) -> None:
+                k = 0
+                while not state["done"] and (not cycles or k < cycles):
+                    t = time.monotonic()
+                    on.set()
+                    await asyncio.sleep(SLICE)
+                    on.clear()
+                    while state["inflight"]:
+                        await asyncio.sleep(0.001)
+                    slices["on"].append((t, time.monotonic()))
+                    t = time.monotonic()
+                    await asyncio.sleep(SLICE)
+                    slices["off"].append((t, time.monotonic()))
+                    k += 1
+
             async def worker() -> None:
                 async with aiohttp.ClientSession(headers=headers) as own:
                     for _ in range(n_requests // CLIENTS):
+                        await on.wait()
+                        state["inflight"] += 1
                         t = time.perf_counter()
                         async with own.get(f"{base}/api/status") as r:
                             await r.read()
                             assert r.status == 200, r.status
                         latencies.append(time.perf_counter() - t)
+                        state["inflight"] -= 1
 
             if n_requests:
+                toggler = asyncio.ensure_future(toggle(0))
                 await asyncio.gather(*(worker() for _ in range(CLIENTS)))
-            else:                       # dashboards only, or nothing (the control)
+                state["done"] = True
+                await toggler
+            elif n_ws:                  # dashboards only: connected the whole window
                 await asyncio.sleep(4.0)
+            else:                       # the control: slices with nothing in them
+                await toggle(6)
             t1 = time.monotonic()
             ws_rate = sum(counts) / max(n_ws, 1) / (t1 - t_ws0) if n_ws else 0.0
             for ws in sockets:
                 await ws.close()
             for r in readers:
                 r.cancel()
-        done_q.put({"t0": t_go, "t1": t1, "lat": latencies, "ws_msgs_per_client_s": ws_rate})
+        done_q.put({"t0": t_go, "t1": t1, "lat": latencies, "ws_msgs_per_client_s": ws_rate, **slices})
 
     asyncio.run(main())
 
@@ -124,6 +154,11 @@ def rate(stamps: list[float], t0: float, t1: float) -> float:
     return sum(1 for t in stamps if t0 <= t <= t1) / (t1 - t0)
 
 
+def rate_in(stamps: list[float], windows: list[tuple[float, float]]) -> float:
+    n = sum(1 for t in stamps for a, b in windows if a <= t <= b)
+    return n / sum(b - a for a, b in windows)
+
+
 def pct(values: list[float], q: float) -> float:
     values = sorted(values)
     return values[min(len(values) - 1, int(round(q * (len(values) - 1))))]
@@ -147,11 +182,13 @@ def trial(port: int, link: str, lines: list[str], quiet: float, n_ws: int, n_req
     stamps = stream(link, lines, finished)
     load.join(10)
     r = box["r"]
-    calm = (rate(stamps, r["t0"] - quiet, r["t0"]) + rate(stamps, r["t1"], r["t1"] + quiet)) / 2
+    if r["on"]:
+        return {**r, "quiet": rate_in(stamps, r["off"]), "loaded": rate_in(stamps, r["on"])}
+    calm = rate_in(stamps, [(r["t0"] - quiet, r["t0"]), (r["t1"], r["t1"] + quiet)])
     return {**r, "quiet": calm, "loaded": rate(stamps, r["t0"], r["t1"])}
 
 
-SCENARIOS = [("control: nothing in the window", 0, 0),
+SCENARIOS = [("control: empty slices", 0, 0),
              (f"{CLIENTS} WebSocket clients", CLIENTS, 0),
              (f"{CLIENTS} WebSockets + {REQUESTS} GET /api/status", CLIENTS, REQUESTS)]
 
@@ -185,7 +222,7 @@ def main() -> None:
     share = args.max_share if args.max_share is not None else "default"
     print(f"API load vs host->printer throughput: daemon in pass-through with its API (api.max_share "
           f"{share}), ping-pong host, instant-ok printer; {args.trials} trials, median of ratios "
-          f"load window / quiet windows around it (target drop < 5%)")
+          f"rate under load / rate without, interleaved (target drop < 5%)")
     for name, _, n_req in SCENARIOS:
         rs = results[name]
         ratios = [r["loaded"] / r["quiet"] for r in rs]

@@ -172,6 +172,10 @@ class LoopBudget:
     printer keeps its pace. A few requests a second never wait.
     """
 
+    # Loop time aiohttp spends on a request outside the handler (parsing, writing, the
+    # connection's callbacks): ~3x the handler's own on the 2-core x86 bench machine.
+    OVERHEAD = 0.0004
+
     def __init__(self, share: float, burst: float = 0.02) -> None:
         self.share, self.burst = max(1e-3, float(share)), burst
         self.debt = 0.0
@@ -199,7 +203,7 @@ class LoopBudget:
             try:
                 yield
             finally:
-                self.debt += time.thread_time() - t0
+                self.debt += time.thread_time() - t0 + self.OVERHEAD
 
 
 @web.middleware
