@@ -155,10 +155,39 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
         if t != cur["line"] + 1:
             settle(t - 1, *printer())
 
+    # Lifts for the travels to reordered paths, in one query: each starts where the item
+    # before it left the printer (a realigning travel, if any, is asked for on its own).
+    planned: dict = {}
+    if beads.grid is not None:
+        here = None
+        keys, starts, ends, before = [], [], [], []
+        for k, it in enumerate(plan.items):
+            if it[0] == "src":
+                mv = np.nonzero(np.isin(program.kind[it[1]:it[2]], (MOVE, ARC)))[0]
+                if len(mv):
+                    here = tuple(program.xyz[it[1] + int(mv[-1]), :2])
+            else:
+                sl = pset.path(it[1])
+                if sl.stop > sl.start:
+                    if it[2] and here is not None:
+                        to = tuple(pset.xyz[sl.start, :2])
+                        keys.append((k, to))
+                        starts.append(here)
+                        ends.append(to)
+                        before.append(k)
+                    here = tuple(pset.xyz[sl.stop - 1, :2])
+        if keys:
+            got = beads.need(np.array(starts), np.array(ends), np.array(before))
+            planned = {key: (st_, float(v)) for key, st_, v in zip(keys, starts, got)}
+
     def go_to(xyz_to: tuple, pos: int) -> None:
         """The writer's own travel from where the printer is to xyz_to."""
         z, e, f, xy = printer()
-        need = beads.need(np.array([xy]), np.array([xyz_to[:2]]), pos)[0]
+        hit = planned.get((pos, tuple(xyz_to[:2])))
+        if hit is not None and abs(hit[0][0] - xy[0]) < 1e-9 and abs(hit[0][1] - xy[1]) < 1e-9:
+            need = hit[1]
+        else:
+            need = beads.need(np.array([xy]), np.array([xyz_to[:2]]), pos)[0]
         text, f_after = travel_mod.travel_lines((xy[0], xy[1], z), xyz_to, need, rel_at(cur["line"]),
                                                 e, travel_mod.infer(program), f)
         for t in text:

@@ -60,7 +60,8 @@ def closest_pairs(q: np.ndarray, sa: np.ndarray, sb: np.ndarray, radius: float,
     if len(qi) == 0:
         return none
     si = seg[pi]
-    key = np.unique(qi * len(sa) + si)
+    key = np.sort(qi * len(sa) + si)       # np.sort + diff: much faster than np.unique here
+    key = key[np.concatenate([[True], key[1:] != key[:-1]])]
     qi, si = key // len(sa), key % len(sa)
     a, b = sa[si], sb[si]
     ab = b - a

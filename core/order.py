@@ -384,9 +384,11 @@ def constraint_edges(pieces: PathSet, params: Params, band: float):
     key = lo * n + hi
     if len(key) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), 0, np.zeros(0)
-    uk, inv = np.unique(key, return_inverse=True)
-    wmax = np.zeros(len(uk))
-    np.maximum.at(wmax, inv, wgt)
+    o = np.argsort(key, kind="stable")
+    ks = key[o]
+    head = np.concatenate([[True], ks[1:] != ks[:-1]])
+    uk = ks[head]
+    wmax = np.maximum.reduceat(wgt[o], np.nonzero(head)[0])
     a, b = uk // n, uk % n
     rev = b * n + a
     j = np.minimum(np.searchsorted(uk, rev), len(uk) - 1)
@@ -462,7 +464,8 @@ def contour_theta(ps: PathSet, points: np.ndarray, w: float) -> np.ndarray:
     if not loops or len(points) == 0:
         return out
     vx, ang = [], []
-    for loop in loops:
+    sides = [_model_side(l[:-1] if len(l) > 3 else l, loops) for l in loops]
+    for loop, side in zip(loops, sides):
         loop = _densify(loop, w / 2)
         closed = np.linalg.norm(loop[0] - loop[-1]) < w
         pts = loop[:-1] if closed and len(loop) > 3 else loop
@@ -472,7 +475,6 @@ def contour_theta(ps: PathSet, points: np.ndarray, w: float) -> np.ndarray:
         phi = np.arctan2(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0], np.einsum("ij,ij->i", a, b))
         if not closed:
             phi[0] = phi[-1] = 0.0
-        side = _model_side(pts, loops)
         vx.append(pts)
         ang.append(math.pi + side * phi)
     vx = np.vstack(vx)

@@ -98,7 +98,7 @@ class Beads:
     @classmethod
     def from_paths(cls, xyz: np.ndarray, off: np.ndarray, delta: np.ndarray, pos_of_path: np.ndarray,
                    params) -> "Beads":
-        """Segments of raised vertices, resampled every w/4, each tagged with its path's plan
+        """Segments of raised vertices, resampled every w/2, each tagged with its path's plan
         position (beads of paths printed later do not exist yet for a travel)."""
         nv = len(xyz)
         path_of_v = np.repeat(np.arange(len(off) - 1), np.diff(off))
@@ -109,7 +109,7 @@ class Beads:
         if len(seg_end) == 0:
             return cls(np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.int64), params, 0.0)
         a3, b3 = xyz[seg_end - 1], xyz[seg_end]
-        pts, seg = sample_segments(a3[:, :2], b3[:, :2], params.w / 4)
+        pts, seg = sample_segments(a3[:, :2], b3[:, :2], params.w / 2)
         ln = np.linalg.norm(b3[:, :2] - a3[:, :2], axis=1)
         t = np.linalg.norm(pts - a3[seg, :2], axis=1) / np.maximum(ln[seg], 1e-12)
         top = a3[seg, 2] + (b3[seg, 2] - a3[seg, 2]) * np.clip(t, 0, 1)
@@ -122,7 +122,7 @@ class Beads:
         out = np.full(len(starts), -np.inf)
         if self.grid is None or len(starts) == 0:
             return out
-        pts, seg = sample_segments(np.asarray(starts, float), np.asarray(ends, float), self.params.w / 4)
+        pts, seg = sample_segments(np.asarray(starts, float), np.asarray(ends, float), self.params.w / 2)
         qi, bi = self.grid.pairs(pts, self.reach)
         before = np.broadcast_to(np.asarray(before), (len(starts),))
         ok = self.pos[bi] < before[seg[qi]]
