@@ -28,6 +28,7 @@ from .layercut import ZLayers
 
 log = logging.getLogger("sublayer.assembler")
 
+PASS_AHEAD = 1         # lines waiting in pass-through: the host's next line overlaps the printer's ok
 IDLE_CLOSE = 0.3       # s without host lines while the printer waits: close the open layer
 MIN_DEADLINE = 0.05    # s; a layer always gets at least this long
 FIRST_DEADLINE = 2.0   # s for the first processed layer, before any print time is known
@@ -126,7 +127,7 @@ class Assembler:
 
     def has_room(self) -> bool:
         if self.engine is None:
-            return self.buffered < 1
+            return self.buffered <= PASS_AHEAD
         return self.buffered < self.max_lines and self.layers_buffered < self.max_layers
 
     # ---- input ---------------------------------------------------------------------------

@@ -29,7 +29,7 @@ MAX_LINE = 512          # bytes; longer host lines are answered with an error, n
 
 class HostHandler(Protocol):
     def host_emergency(self, raw: bytes) -> None: ...
-    def host_command(self, command: str) -> bool: ...   # True: room, ok now; False: hold the ok
+    def host_command(self, command: str, code: str) -> bool: ...   # True: room, ok now; False: hold the ok
     def host_immediate(self, command: str) -> None: ...  # answer later via HostSide.send
     def host_reset(self) -> None: ...                    # M110 (a new session or print start)
 
@@ -47,6 +47,7 @@ class HostSide:
         self.last_rx = 0.0
         self._last_tx = 0.0
         self._inbuf = b""
+        self._cork: bytearray | None = None
         self._outbuf = bytearray()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._busy_task: asyncio.Task | None = None
@@ -95,6 +96,9 @@ class HostSide:
 
     def _write(self, data: bytes) -> None:
         self._last_tx = time.monotonic()
+        if self._cork is not None:
+            self._cork += data
+            return
         if self._outbuf:
             self._outbuf += data
         else:
@@ -152,15 +156,21 @@ class HostSide:
         if len(self._inbuf) > MAX_LINE:
             lines.append(self._inbuf)
             self._inbuf = b""
-        for raw in lines:
-            try:
-                self.handle_line(raw)
-            except Exception:  # one bad line must never take the daemon down
-                log.exception("host line %r", raw[:80])
-                self.errors += 1
+        self._cork = bytearray()   # answers to this batch of lines go out in one write
+        try:
+            for raw in lines:
+                try:
+                    self.handle_line(raw)
+                except Exception:  # one bad line must never take the daemon down
+                    log.exception("host line %r", raw[:80])
+                    self.errors += 1
+        finally:
+            data, self._cork = bytes(self._cork), None
+            if data:
+                self._write(data)
 
     def handle_line(self, raw: bytes) -> None:
-        if lineproto.has_m112(raw):
+        if b"M112" in raw and lineproto.has_m112(raw):
             self.handler.host_emergency(raw)
             return
         if not raw.strip():
@@ -210,7 +220,7 @@ class HostSide:
             self.waiting_answers += 1
             self.handler.host_immediate(command)
             return
-        if self.handler.host_command(command) and not self.owed_oks:
+        if self.handler.host_command(command, code) and not self.owed_oks:
             self.send("ok")
         else:
             self.owed_oks += 1

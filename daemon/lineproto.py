@@ -26,7 +26,7 @@ def checksum(data: bytes) -> int:
     cs = 0
     for b in data:
         cs ^= b
-    return cs & 0xFF
+    return cs
 
 
 def format_line(number: int, command: str) -> bytes:

@@ -83,6 +83,7 @@ class PrinterSide:
         self._ok_after_resend: Optional[bool] = None   # detected at the first resend
         self._resend_hold: Optional[asyncio.TimerHandle] = None
         self._inbuf = b""
+        self._cork: list[bytes] | None = None
         self._last_rx = 0.0
         self._last_hello = 0.0
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -212,9 +213,20 @@ class PrinterSide:
         return sum(e.nbytes for e in self._inflight) + nbytes <= self.rx_buffer
 
     def pump(self) -> None:
-        """Send as many lines as the window allows: resends, then immediates, then the job."""
+        """Send as many lines as the window allows: resends, then immediates, then the job.
+
+        Lines sent in one pump go out in one write (fewer wake-ups of the board's reader)."""
         if self.state != "operational" or self._resend_hold is not None:
             return
+        self._cork = []
+        try:
+            self._fill()
+        finally:
+            data, self._cork = b"".join(self._cork), None
+            if data:
+                self._write(data)
+
+    def _fill(self) -> None:
         while True:
             if self._rewind:
                 e = self._rewind[0]
@@ -230,8 +242,7 @@ class PrinterSide:
                 cmd, tag = None, "job"
             else:
                 return
-            data_len = 16 + len(cmd or "")
-            if not self._window_free(data_len if cmd else 0):
+            if self._inflight and not self._window_free(16 + len(cmd or "")):
                 return
             if cmd is None:
                 cmd = self.source()
@@ -255,7 +266,10 @@ class PrinterSide:
         e.nbytes = len(data)
         self._inflight.append(e)
         self.max_inflight = max(self.max_inflight, len(self._inflight))
-        self._write(data)
+        if self._cork is not None:
+            self._cork.append(data)
+        else:
+            self._write(data)
 
     def _write(self, data: bytes) -> None:
         if self._fd is None:
@@ -281,6 +295,9 @@ class PrinterSide:
         lines = (self._inbuf + data).split(b"\n")
         self._inbuf = lines.pop()[-4096:]
         for raw in lines:
+            if raw[:2] == b"ok" and len(raw) <= 3:   # the common case, kept cheap
+                self._on_ok("ok")
+                continue
             text = raw.decode("ascii", "replace").strip().strip("\x00")
             if text:
                 try:

@@ -66,7 +66,21 @@ def _engine_factory_for(mesh, transform: str, config: dict) -> Optional[Callable
     except ImportError:
         log.warning("core engine (sublayer.core.stream) not available: mesh kept, printing pass-through")
         return None
-    return lambda: stream.make_engine(mesh, transform, config)
+    full = _with_defaults(config)
+    return lambda: stream.make_engine(mesh, transform, full)
+
+
+def _with_defaults(config: dict) -> dict:
+    """The documented defaults under whatever sections the caller's config sets (the CLI passes
+    a validated full config; tests and the API may pass only the daemon's sections)."""
+    from sublayer.core.config import defaults
+    full = defaults()
+    for section, values in config.items():
+        if isinstance(values, dict) and isinstance(full.get(section), dict):
+            full[section] = {**full[section], **values}
+        else:
+            full[section] = values
+    return full
 
 
 def _load_and_prepare(name: str, data: bytes, transform: str):
@@ -173,13 +187,13 @@ class Daemon:
             log.info("job finished (%d lines sent)", self.printer.counters["sent"])
 
     # ---- HostHandler ---------------------------------------------------------------------
-    def host_command(self, command: str) -> bool:
+    def host_command(self, command: str, code: str) -> bool:
         if self.job["aborted"]:
             self.assembler.counters["dropped_after_abort"] += 1
             return True
         if command in self.cancel_markers:
             self._cancel(f"cancel marker {command!r}")
-        if lineproto.command_code(command) in MOTION:
+        if code in MOTION and not self.job["active"]:
             self.job["active"] = True
         return self.assembler.accept(command)
 

@@ -34,6 +34,14 @@ def test_any_single_byte_change_is_caught(n, command, data):
         assert new == ord("*")
 
 
+@given(st.binary(max_size=300))
+def test_checksum_is_the_xor_of_all_bytes(data):
+    expected = 0
+    for b in data:
+        expected ^= b
+    assert lineproto.checksum(data) == expected
+
+
 @given(st.binary(max_size=200))
 def test_parse_never_raises(raw):
     hl = lineproto.parse_host_line(raw)
@@ -63,7 +71,7 @@ class Recorder:
     def host_emergency(self, raw):
         self.emergencies.append(raw)
 
-    def host_command(self, command):
+    def host_command(self, command, code):
         self.commands.append(command)
         return True
 

@@ -36,7 +36,8 @@ async def test_builtin_virtual_printer_streams_a_job(tmp_path):
         await asyncio.to_thread(host.print_lines, lines, corrupt=[5])
         ok = await asyncio.to_thread(host.command, "M105")
         assert "T:" in ok and "B:" in ok and "/0.0" in ok   # the job's end code turned the heaters off
-        await harness.until(lambda: len(d.sim.received) >= len(lines), 10, "virtual printer done")
+        await harness.until(lambda: len([r for r in d.sim.received if r != "M105"]) >= len(lines), 10,
+                            "virtual printer done")
         summary = d.sim.summary()
         host.close()
         kinds = set()
@@ -68,7 +69,8 @@ async def test_cancel_drops_the_buffer_and_releases_the_host(tmp_path):
             assert result["dropped"] > 50
             printer.release()
             await task
-            await asyncio.sleep(0.5)
+            await harness.until(lambda: not d.assembler.buffered and printer.received[-1] == JOB[299], 5,
+                                "the lines sent after the cancel")
             # after the cancel the printer got only lines the host sent after it, never the dropped ones
             after = printer.received[sent_before:]
             assert after == JOB[300 - len(after):300]
@@ -101,17 +103,16 @@ async def test_pause_holds_and_resume_continues_in_order(tmp_path):
     try:
         async with harness.running_daemon(cfg, IdentityEngine) as d:
             host = await _host(cfg)
-            task = asyncio.create_task(asyncio.to_thread(host.print_lines, JOB))
-            await harness.until(lambda: len(printer.received) > 60, 5, "printing")
+            await asyncio.to_thread(host.print_lines, JOB[:150])   # the last layer is still open
             await d.job_action("pause")
-            await asyncio.sleep(0.2)
+            await asyncio.sleep(0.1)   # a line already on the wire still arrives
             held_at = len(printer.received)
-            await asyncio.sleep(0.3)
-            assert len(printer.received) == held_at and d.snapshot()["job"]["paused"]
+            await asyncio.sleep(0.5)   # the open layer closes on idle, but nothing is sent
+            assert len(printer.received) == held_at < 150 and d.snapshot()["job"]["paused"]
             ok = await asyncio.to_thread(host.command, "M105")   # immediates still pass while paused
             assert "T:" in ok
             await d.job_action("resume")
-            await task
+            await asyncio.to_thread(host.print_lines, JOB[150:], start=151)
             await harness.until(lambda: len([r for r in printer.received if r != "M105"]) >= len(JOB), 5, "all")
             assert [r for r in printer.received if r != "M105"] == JOB
             assert d.layer_detail(2)["after"] == d.layer_detail(2)["before"]

@@ -1,0 +1,297 @@
+"""Daemon benchmarks: pass-through throughput against a direct pty pair in the same run,
+M112 latency with a full buffer, and the daemon's memory with a 225k-triangle mesh loaded.
+
+Host, daemon and printer are three processes on real ptys, as in production. The printer
+answers `ok` at once (a trivial instant-ok board), so the figure is the daemon's own ceiling.
+
+    .venv/bin/python bench/bench_daemon.py [--lines 20000] [--trials 10]
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import multiprocessing as mp
+import os
+import statistics
+import sys
+import tempfile
+import termios
+import time
+import tty
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "tests"))
+from peers.harness import daemon_config, strip  # noqa: E402
+from peers.host import numbered  # noqa: E402
+
+BENCHY = "/work/shared/meshes/3DBenchy.stl"
+
+
+# ---- peers ---------------------------------------------------------------------------------
+def instant_printer(link: str, hold_after: int, m112_q) -> None:
+    """ok per line at once; with hold_after > 0 it stops answering after that many lines, and
+    on M112 reports the arrival time, then resets (`start`) to be used again."""
+    master, slave = os.openpty()
+    tty.setraw(master)
+    tty.setraw(slave)
+    path = os.ttyname(slave)
+    os.close(slave)
+    if os.path.lexists(link):
+        os.unlink(link)
+    os.symlink(path, link)
+    buf, count = b"", 0
+    while True:
+        try:
+            data = os.read(master, 65536)
+        except OSError:
+            time.sleep(0.01)
+            continue
+        buf += data
+        *lines, buf = buf.split(b"\n")
+        oks = 0
+        for line in lines:
+            if b"M112" in line:
+                m112_q.put(time.monotonic())
+                time.sleep(0.05)
+                count = 0
+                os.write(master, b"start\n")
+                continue
+            if b"M110" in line:
+                count = 0
+                oks += 1
+                continue
+            count += 1
+            if not hold_after or count <= hold_after:
+                oks += 1
+        if oks:
+            os.write(master, b"ok\n" * oks)
+
+
+def virtual_printer(link: str) -> None:
+    """OctoPrint's Virtual Printer behind the tests' pty bridge, in its own process."""
+    from peers.virtual_printer import VirtualPrinterPeer
+    VirtualPrinterPeer(link)
+    while True:
+        time.sleep(3600)
+
+
+def run_daemon_process(cfg: dict, engine: bool, mesh: str | None, ready) -> None:
+    from sublayer.daemon.assembler import IdentityEngine
+    from sublayer.daemon.service import Daemon
+
+    async def main() -> None:
+        d = Daemon(cfg, engine_factory=IdentityEngine if engine else None)
+        await d.start()
+        if mesh:
+            with open(mesh, "rb") as f:
+                await d.set_mesh(os.path.basename(mesh), f.read(), "auto")
+        while d.printer.state != "operational":
+            await asyncio.sleep(0.01)
+        ready.set()
+        await asyncio.Event().wait()
+
+    asyncio.run(main())
+
+
+class Host:
+    """A ping-pong host on raw fds: as fast as a host can be, so the daemon is what is measured."""
+
+    def __init__(self, path: str) -> None:
+        self.fd = os.open(path, os.O_RDWR | os.O_NOCTTY)
+        tty.setraw(self.fd)
+        attrs = termios.tcgetattr(self.fd)
+        attrs[6][termios.VMIN], attrs[6][termios.VTIME] = 1, 0
+        termios.tcsetattr(self.fd, termios.TCSANOW, attrs)
+        self.buf = b""
+
+    def wait_ok(self, timeout: float | None = None) -> bool:
+        import select
+        while True:
+            i = self.buf.find(b"ok")
+            nl = self.buf.find(b"\n", i) if i >= 0 else -1
+            if nl >= 0:
+                self.buf = self.buf[nl + 1:]
+                return True
+            if timeout is not None and not select.select([self.fd], [], [], timeout)[0]:
+                return False
+            self.buf += os.read(self.fd, 4096)
+
+    def run(self, lines: list[str], window: int = 1) -> float:
+        """Send every line; at most `window` lines without their ok (1 = ping-pong)."""
+        os.write(self.fd, numbered(0, "M110 N0"))
+        self.wait_ok()
+        data = [numbered(n, cmd) for n, cmd in enumerate(lines, 1)]
+        t0 = time.perf_counter()
+        sent = acked = 0
+        while acked < len(data):
+            if sent < len(data) and sent - acked < window:
+                k = min(window - (sent - acked), len(data) - sent)
+                os.write(self.fd, b"".join(data[sent:sent + k]))
+                sent += k
+            self.buf += os.read(self.fd, 65536)
+            k = self.buf.count(b"ok")
+            if k:
+                acked += k
+                self.buf = self.buf[self.buf.rindex(b"ok") + 2:]
+        return len(lines) / (time.perf_counter() - t0)
+
+    def close(self) -> None:
+        os.close(self.fd)
+
+
+# ---- measurements --------------------------------------------------------------------------
+def job(n: int) -> list[str]:
+    with open(os.path.join(ROOT, "fixtures", "gcode", "dome_h0.2_prusa_rel.gcode")) as f:
+        lines = [l for l in strip(f.read()) if not l.startswith(("M109", "M190", "M112"))]
+    return (lines * (n // len(lines) + 1))[:n]
+
+
+def start_printer(tmp: str, hold_after: int = 0):
+    q = mp.Queue()
+    p = mp.Process(target=instant_printer, args=(os.path.join(tmp, "printer"), hold_after, q), daemon=True)
+    p.start()
+    while not os.path.lexists(os.path.join(tmp, "printer")):
+        time.sleep(0.01)
+    return p, q
+
+
+def start_daemon(tmp: str, engine: bool = False, mesh: str | None = None, rx_buffer: int = 0):
+    cfg = daemon_config(tmp, printer={"rx_buffer": rx_buffer})
+    ready = mp.Event()
+    p = mp.Process(target=run_daemon_process, args=(cfg, engine, mesh, ready), daemon=True)
+    p.start()
+    if not ready.wait(120):
+        raise RuntimeError("daemon did not come up")
+    return p, cfg["host"]["link"]
+
+
+def vm(pid: int, key: str) -> float:
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith(key):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def throughput(n: int) -> dict:
+    """Lines/s: direct, through the daemon ping-pong, and with character counting to the board.
+
+    Direct and daemon runs alternate (twice each) so a burst of load elsewhere on the machine
+    hits both; the best of each is kept."""
+    lines = job(n)
+    out = {"direct": 0.0, "daemon": 0.0, "direct_w8": 0.0, "daemon_w8": 0.0}
+    with tempfile.TemporaryDirectory() as tmp:
+        printer, _ = start_printer(tmp)
+        for _ in range(2):
+            for key, rx, window in (("direct", None, 1), ("daemon", 0, 1),
+                                    ("direct_w8", None, 8), ("daemon_w8", 128, 8)):
+                if rx is None:
+                    host = Host(os.path.join(tmp, "printer"))
+                    out[key] = max(out[key], host.run(lines, window))
+                    host.close()
+                    continue
+                sub = tempfile.mkdtemp(dir=tmp)
+                os.symlink(os.path.join(tmp, "printer"), os.path.join(sub, "printer"))
+                daemon, link = start_daemon(sub, rx_buffer=rx)
+                host = Host(link)
+                out[key] = max(out[key], host.run(lines, window))
+                host.close()
+                daemon.terminate()
+                daemon.join()
+        printer.terminate()
+    return out
+
+
+def vp_ratio(n: int) -> tuple[float, float]:
+    """Ping-pong host to OctoPrint's Virtual Printer, direct and through the daemon, alternating."""
+    lines = job(n)
+    direct = via = 0.0
+    with tempfile.TemporaryDirectory() as tmp:
+        link = os.path.join(tmp, "printer")
+        vp = mp.Process(target=virtual_printer, args=(link,), daemon=True)
+        vp.start()
+        while not os.path.lexists(link):
+            time.sleep(0.01)
+        for _ in range(2):
+            host = Host(link)
+            direct = max(direct, host.run(lines))
+            host.close()
+            sub = tempfile.mkdtemp(dir=tmp)
+            os.symlink(link, os.path.join(sub, "printer"))
+            daemon, hlink = start_daemon(sub)
+            host = Host(hlink)
+            via = max(via, host.run(lines))
+            host.close()
+            daemon.terminate()
+            daemon.join()
+        vp.terminate()
+    return direct, via
+
+
+def m112_latency(trials: int) -> list[float]:
+    lines = job(20000)
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        printer, q = start_printer(tmp, hold_after=300)
+        daemon, link = start_daemon(tmp, engine=True)
+        host = Host(link)
+        for _ in range(trials):
+            os.write(host.fd, numbered(0, "M110 N0"))
+            host.wait_ok()
+            for n, cmd in enumerate(lines, 1):   # until the daemon holds the ok: buffer full
+                os.write(host.fd, numbered(n, cmd))
+                if not host.wait_ok(timeout=0.3):
+                    break
+            t0 = time.monotonic()
+            os.write(host.fd, b"M112\n")
+            out.append((q.get(timeout=5) - t0) * 1000)
+            time.sleep(0.3)                       # the board resets; the daemon says hello again
+            host.buf = b""
+            termios.tcflush(host.fd, termios.TCIFLUSH)
+        host.close()
+        daemon.terminate()
+        printer.terminate()
+    return out
+
+
+def memory(n: int) -> dict:
+    lines = job(n)
+    with tempfile.TemporaryDirectory() as tmp:
+        printer, _ = start_printer(tmp)
+        daemon, link = start_daemon(tmp, mesh=BENCHY if os.path.exists(BENCHY) else None)
+        host = Host(link)
+        host.run(lines)
+        host.close()
+        res = {"rss_mb": vm(daemon.pid, "VmRSS"), "peak_mb": vm(daemon.pid, "VmHWM")}
+        daemon.terminate()
+        printer.terminate()
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--lines", type=int, default=20000)
+    ap.add_argument("--trials", type=int, default=10)
+    args = ap.parse_args()
+    t = throughput(args.lines)
+    print(f"pass-through, {args.lines} lines, instant-ok printer (best of 2, alternating runs):")
+    print(f"  ping-pong host (OctoPrint), direct pty pair     {t['direct']:9.0f} lines/s")
+    print(f"  ping-pong host through the daemon               {t['daemon']:9.0f} lines/s   ratio {t['daemon'] / t['direct']:.2f}")
+    print(f"  8 lines in flight, direct pty pair              {t['direct_w8']:9.0f} lines/s")
+    print(f"  8 lines in flight through the daemon (rx 128)   {t['daemon_w8']:9.0f} lines/s   ratio "
+          f"{t['daemon_w8'] / t['direct_w8']:.2f}   (targets >= 5000 lines/s, >= 0.8)")
+    vd, vv = vp_ratio(args.lines // 2)
+    print(f"ping-pong host to OctoPrint's Virtual Printer, {args.lines // 2} lines:")
+    print(f"  direct                {vd:7.0f} lines/s")
+    print(f"  through the daemon    {vv:7.0f} lines/s   ratio {vv / vd:.2f}   (target >= 0.8)")
+    lat = m112_latency(args.trials)
+    print(f"M112 with a full buffer (2 layers, ~{300} lines held), {len(lat)} trials: "
+          f"median {statistics.median(lat):.2f} ms, max {max(lat):.2f} ms  (target < 20 ms)")
+    mem = memory(5000)
+    mesh = "3DBenchy 225k triangles" if os.path.exists(BENCHY) else "no mesh"
+    print(f"daemon memory with {mesh} loaded, after 5000 lines: RSS {mem['rss_mb']:.0f} MB, "
+          f"peak {mem['peak_mb']:.0f} MB  (target < 250 MB)")
+
+
+if __name__ == "__main__":
+    main()
