@@ -24,10 +24,10 @@ antialias:
 
 order:
   enabled: true         # split and reorder paths so the nozzle never ploughs an earlier, higher path
-  time_budget: 100      # ms per layer for the seam-minimising search (anytime: best found is used)
+  time_budget: 100      # ms per layer for ordering; the seam-minimising search gets what splitting leaves (anytime: greedy at worst, best found is used)
   seam_distance: 4.0    # multiples of w: a next path starting this close to the last end is no seam
   reverse_perimeters: false # allow reversing perimeter direction (infill may always be reversed)
-  plough_tolerance: 0.02 # mm, the checker counts a plough when the tip is this far below a printed bead
+  plough_tolerance: 0.02 # mm, the checker counts a plough when the tip is this far below a printed bead; paths are split where either order would exceed it, ordered beyond half of it
 
 evaluate:
   samples: 20000        # count, points sampled on the mesh surface (area-uniform, seeded)
