@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Optional, Protocol
 
 from .layercut import ZLayers
+from .lineproto import strip_comment
 
 log = logging.getLogger("sublayer.assembler")
 
@@ -251,11 +252,22 @@ class Assembler:
             info.update(status="passed", reason=reason, lines_out=len(seg.original), stats={},
                         before=seg.original, after=seg.original)
         else:
-            lines, stats = result
+            # A comment-only line would get no ok from the printer (and stall ping-pong): send
+            # commands only, as a host does.
+            lines = [c for c in map(strip_comment, result[0]) if c]
+            stats = result[1]
             seg.lines = deque(lines)
-            self.counters["layers_processed"] += 1
-            info.update(status="processed", reason=None, lines_out=len(lines), stats=stats,
-                        before=seg.original, after=lines)
+            engine_reason = stats.get("passed") if isinstance(stats, dict) else None
+            if isinstance(engine_reason, str) and engine_reason:
+                # the engine chose to leave this layer as sent (first layer, placing the mesh...)
+                self.counters["layers_passed"] += 1
+                self.passed_reasons[engine_reason] += 1
+                info.update(status="passed", reason=engine_reason, lines_out=len(lines), stats=stats,
+                            before=seg.original, after=lines)
+            else:
+                self.counters["layers_processed"] += 1
+                info.update(status="processed", reason=None, lines_out=len(lines), stats=stats,
+                            before=seg.original, after=lines)
         if not seg.lines:   # an empty replacement still releases the layer's buffer share
             self.buffered -= len(seg.original)
             seg.original = []
