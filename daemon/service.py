@@ -111,7 +111,8 @@ class Daemon:
         self.mesh_path, self.transform = mesh_path, transform
         self.mesh_name: Optional[str] = None
         self.mesh = None                 # the loaded core.mesh.Mesh, kept for the engine
-        self._engine_factory = engine_factory
+        self._fixed_factory = engine_factory   # tests: an engine without a mesh
+        self._mesh_factory: Optional[Callable[[], LayerEngine]] = None
         self.job = {"active": False, "paused": False, "aborted": False}
         self.last_layer: Optional[dict] = None
         self._details: OrderedDict[int, dict] = OrderedDict()
@@ -136,7 +137,7 @@ class Daemon:
         self.link = open_pty(self.link_path, hc.get("group"))
         self.assembler = Assembler(int(bc.get("max_layers", 2)), int(bc.get("max_lines", 20000)),
                                    float(bc.get("layer_deadline", 0.5)), self._wake, self._on_layer,
-                                   self._engine_factory)
+                                   self._mesh_factory or self._fixed_factory)
         self.printer = PrinterSide(port, int(pc.get("baudrate", 250000)), self, self.assembler.pop,
                                    int(pc.get("rx_buffer", 0)), float(pc.get("timeout", 30)),
                                    float(pc.get("reconnect_interval", 2)))
@@ -300,24 +301,22 @@ class Daemon:
         return {"action": action, "paused": self.job["paused"]}
 
     async def set_mesh(self, name: str, data: bytes, transform: str = "auto") -> dict:
-        from sublayer.core.mesh import load_mesh   # raises MeshError on a bad mesh
-        loop = asyncio.get_running_loop()
+        loop = asyncio.get_running_loop()   # load_mesh raises MeshError on a bad mesh
         mesh, warnings = await loop.run_in_executor(None, lambda: _load_and_prepare(name, data, transform))
         for w in warnings:
             log.warning("mesh %s: %s", name, w)
-        factory = self._engine_factory or _engine_factory_for(mesh, transform, self.config)
+        factory = self._fixed_factory or _engine_factory_for(mesh, transform, self.config)
         self.mesh_name, self.transform, self.mesh = name, transform, mesh
+        self._mesh_factory = factory
         if self.assembler is not None:
             self.assembler.set_engine_factory(factory)
-        else:
-            self._engine_factory = factory
         log.info("mesh %s loaded (%s)", name, "engine ready" if factory else "no engine: pass-through")
         return {"mesh": name, "transform": transform, "engine": factory is not None,
                 "faces": int(len(getattr(mesh, "faces", []))), "warnings": list(warnings)}
 
     def clear_mesh(self) -> dict:
         self.mesh_name = self.mesh = None
-        self._engine_factory = None
+        self._mesh_factory = None
         if self.assembler is not None:
             self.assembler.set_engine_factory(None)
         log.info("mesh cleared: pass-through")

@@ -57,3 +57,25 @@ async def test_printer_gets_what_sublayer_process_writes(tmp_path):
     got = harness.job_only(printer.received)   # immediates (M105...) jump the queue by design
     assert got == harness.job_only(expected)
     assert got != harness.job_only(sent)
+
+
+async def test_mesh_is_replaced_cleared_and_validated(tmp_path):
+    from sublayer.core.mesh import MeshError
+    meshes = ROOT / "fixtures" / "meshes"
+    cfg = harness.daemon_config(tmp_path)
+    printer = RawPrinter(cfg["printer"]["port"])
+    try:
+        async with harness.running_daemon(cfg) as d:
+            assert d.assembler.engine is None                      # no mesh: pass-through
+            await d.set_mesh("wedge10.stl", (meshes / "wedge10.stl").read_bytes(), "auto")
+            first = d.assembler.engine
+            await d.set_mesh("dome.stl", (meshes / "dome.stl").read_bytes(), "auto")
+            assert d.assembler.engine is not first and d.snapshot()["job"]["mesh"] == "dome.stl"
+            assert len(d.assembler.engine.mesh.faces) == len(d.mesh.faces)
+            with pytest.raises(MeshError):
+                await d.set_mesh("broken.stl", b"solid nothing\nendsolid\n", "auto")
+            assert d.snapshot()["job"]["mesh"] == "dome.stl"       # a bad upload changes nothing
+            d.clear_mesh()
+            assert d.assembler.engine is None and d.snapshot()["job"]["mesh"] is None
+    finally:
+        printer.close()
