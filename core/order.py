@@ -91,7 +91,7 @@ def _turn(ps: PathSet) -> np.ndarray:
 
 
 def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float, own: float, step: float,
-                       ident: np.ndarray | None = None, arc: np.ndarray | None = None):
+                       ident: np.ndarray | None = None, arc: np.ndarray | None = None, sample: float = 0.0):
     """Pairs (position, segment start vertex, dz, distance) of the samples of `paths` (every
     vertex and every segment's mid-point; a position is a vertex index, +0.5 for a mid-point)
     against the segments of `paths` within e, at the segment's nearest point (local minima of
@@ -111,8 +111,15 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     nv = len(path_of_v)
     segs = verts[np.isin(verts + 1, verts) & (path_of_v[np.minimum(verts + 1, nv - 1)] == path_of_v[verts])]
     xyz = ps.xyz
-    pos = np.concatenate([verts.astype(float), segs + 0.5])
-    qxyz = np.vstack([xyz[verts], (xyz[segs] + xyz[segs + 1]) / 2])
+    # Samples: every vertex and points every <= `sample` mm inside each segment (the checker's
+    # spacing for the graph; 0: the mid-point only, enough to see where an order flips).
+    sl = np.linalg.norm(xyz[segs + 1, :2] - xyz[segs, :2], axis=1)
+    nin = np.maximum(1, np.ceil(sl / sample).astype(np.int64)) if sample > 0 else np.ones(len(segs), np.int64)
+    rep = np.repeat(np.arange(len(segs)), nin)
+    kk = np.arange(nin.sum()) - np.repeat(np.cumsum(nin) - nin, nin)
+    fr = (kk + 0.5) / nin[rep]
+    pos = np.concatenate([verts.astype(float), segs[rep] + fr])
+    qxyz = np.vstack([xyz[verts], xyz[segs[rep]] + (xyz[segs[rep] + 1] - xyz[segs[rep]]) * fr[:, None]])
     qi, si, d, t = interference.closest_pairs(qxyz[:, :2], xyz[segs, :2], xyz[segs + 1, :2], e, step)
     nxt = np.searchsorted(segs, segs + 1)
     nxt_ok = (nxt < len(segs)) & (segs[np.minimum(nxt, len(segs) - 1)] == segs + 1)
@@ -144,7 +151,7 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
         ident = path_of_v
     qv = np.floor(q).astype(np.int64)
     seg_len = np.abs(arc[g + 1] - arc[g])
-    q_arc = np.where(q > qv, (arc[qv] + arc[np.minimum(qv + 1, nv - 1)]) / 2, arc[qv])
+    q_arc = np.where(q > qv, arc[qv] + (q - qv) * (arc[np.minimum(qv + 1, nv - 1)] - arc[qv]), arc[qv])
     same = ident[qv] == ident[g]
     b_arc = arc[g] + np.sign(arc[g + 1] - arc[g]) * t * seg_len
     far = ~same | (np.abs(q_arc - b_arc) >= own)
@@ -370,7 +377,7 @@ def constraint_edges(pieces: PathSet, params: Params, band: float):
     n = len(pieces)
     e = interference.eps(params.w, params.tau, params.alpha_deg, pieces.h)
     own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
-    v, g, dz, _, _ = interference_pairs(pieces, np.arange(n), params, e, own, e / 2)
+    v, g, dz, _, _ = interference_pairs(pieces, np.arange(n), params, e, own, e / 2, sample=params.w / 2)
     if n == 0 or len(v) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), 0, np.zeros(0)
     path_of_v = np.repeat(np.arange(n), np.diff(pieces.off))
@@ -464,7 +471,7 @@ def contour_theta(ps: PathSet, points: np.ndarray, w: float) -> np.ndarray:
     if not loops or len(points) == 0:
         return out
     vx, ang = [], []
-    sides = [_model_side(l[:-1] if len(l) > 3 else l, loops) for l in loops]
+    sides = _model_sides([l[:-1] if len(l) > 3 else l for l in loops], loops)
     for loop, side in zip(loops, sides):
         loop = _densify(loop, w / 2)
         closed = np.linalg.norm(loop[0] - loop[-1]) < w
@@ -501,21 +508,28 @@ def _densify(loop: np.ndarray, step: float) -> np.ndarray:
     return np.vstack([a[seg] + (b[seg] - a[seg]) * t[:, None], loop[-1:]])
 
 
-def _model_side(pts: np.ndarray, loops: list) -> float:
-    """+1 when the model lies left of the loop's direction, -1 when right (even-odd rule)."""
-    seg = np.roll(pts, -1, axis=0) - pts
-    k = int(np.argmax(np.einsum("ij,ij->i", seg, seg)))
-    mid = pts[k] + seg[k] / 2
-    nrm = np.array([-seg[k, 1], seg[k, 0]]) / max(np.linalg.norm(seg[k]), 1e-12)
-    probe = mid + nrm * 1e-3 * max(1.0, np.linalg.norm(seg[k]))
-    inside = False
-    for l in loops:
-        a, b = l, np.roll(l, -1, axis=0)
-        cross = (a[:, 1] > probe[1]) != (b[:, 1] > probe[1])
+def _model_sides(loops_open: list, loops: list) -> list[float]:
+    """Per loop, +1 when the model lies left of its direction, -1 when right: a probe just left
+    of its longest edge, tested against every loop at once (even-odd rule)."""
+    probes = []
+    for pts in loops_open:
+        seg = np.roll(pts, -1, axis=0) - pts
+        k = int(np.argmax(np.einsum("ij,ij->i", seg, seg)))
+        ln = max(float(np.linalg.norm(seg[k])), 1e-12)
+        nrm = np.array([-seg[k, 1], seg[k, 0]]) / ln
+        probes.append(pts[k] + seg[k] / 2 + nrm * 1e-3 * max(1.0, ln))
+    probes = np.asarray(probes)
+    a = np.vstack([l for l in loops])
+    b = np.vstack([np.roll(l, -1, axis=0) for l in loops])
+    crossings = np.zeros(len(probes), np.int64)
+    for c0 in range(0, len(a), 4096):
+        aa, bb = a[c0:c0 + 4096], b[c0:c0 + 4096]
+        py = probes[:, 1:2]
+        cross = (aa[None, :, 1] > py) != (bb[None, :, 1] > py)
         with np.errstate(divide="ignore", invalid="ignore"):
-            x = a[:, 0] + (probe[1] - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
-        inside ^= bool((cross & (x > probe[0])).sum() % 2)
-    return 1.0 if inside else -1.0
+            x = aa[None, :, 0] + (py - aa[None, :, 1]) * (bb[None, :, 0] - aa[None, :, 0]) / (bb[None, :, 1] - aa[None, :, 1])
+        crossings += (cross & (x > probes[:, 0:1])).sum(axis=1)
+    return [1.0 if c % 2 else -1.0 for c in crossings.tolist()]
 
 
 def _hull(xy: np.ndarray) -> np.ndarray:
