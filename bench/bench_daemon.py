@@ -182,7 +182,7 @@ def throughput(n: int) -> dict:
     out = {"direct": 0.0, "daemon": 0.0, "direct_w8": 0.0, "daemon_w8": 0.0}
     with tempfile.TemporaryDirectory() as tmp:
         printer, _ = start_printer(tmp)
-        for _ in range(2):
+        for _ in range(3):
             for key, rx, window in (("direct", None, 1), ("daemon", 0, 1),
                                     ("direct_w8", None, 8), ("daemon_w8", 128, 8)):
                 if rx is None:
@@ -212,7 +212,7 @@ def vp_ratio(n: int) -> tuple[float, float]:
         vp.start()
         while not os.path.lexists(link):
             time.sleep(0.01)
-        for _ in range(2):
+        for _ in range(3):
             host = Host(link)
             direct = max(direct, host.run(lines))
             host.close()
@@ -268,13 +268,73 @@ def memory(n: int) -> dict:
     return res
 
 
+def host_process(link: str, lines: list[str], window: int, out_q) -> None:
+    host = Host(link)
+    out_q.put(host.run(lines, window))
+    host.close()
+
+
+async def _kitten(gcode: str, mesh: str) -> dict:
+    """Stream the Kitten job through the daemon with its mesh; per-layer processing vs print time.
+
+    The daemon (loop + engine worker) is pinned to CPU 0; host and printer run in processes on
+    the other core. Print time is the daemon's own estimate (path length / feed rate, no
+    acceleration), which is shorter than the real print, so the ratio is conservative."""
+    from sublayer.daemon.service import Daemon
+    with open(gcode) as f:
+        lines = strip(f.read())
+    os.sched_setaffinity(0, {0})
+    with tempfile.TemporaryDirectory() as tmp:
+        printer, _ = start_printer(tmp)
+        cfg = daemon_config(tmp, buffer={"layer_deadline": 1000, "max_layers": 2})
+        d = Daemon(cfg)
+        await d.start()
+        while d.printer.state != "operational":
+            await asyncio.sleep(0.01)
+        with open(mesh, "rb") as f:
+            await d.set_mesh(os.path.basename(mesh), f.read(), "auto")
+        layers: list[dict] = []
+        q = d.bus.subscribe()
+        res_q = mp.Queue()
+        hp = mp.Process(target=host_process, args=(d.link.link, lines, 1, res_q), daemon=True)
+        hp.start()
+        t0 = time.perf_counter()
+        while hp.is_alive() or not q.empty():
+            try:
+                ev = await asyncio.wait_for(q.get(), 0.5)
+            except asyncio.TimeoutError:
+                continue
+            if ev["type"] == "layer":
+                layers.append(ev)
+        wall = time.perf_counter() - t0
+        rate = res_q.get(timeout=5)
+        peak = vm(os.getpid(), "VmHWM")
+        snap = d.snapshot()
+        await d.stop()
+        printer.terminate()
+    done = [e for e in layers if e["status"] == "processed" and e["estimated_print_s"] > 0]
+    ratios = [e["time_ms"] / 1000 / e["estimated_print_s"] for e in done]
+    worst = max(range(len(done)), key=lambda i: ratios[i]) if done else None
+    return {"lines": len(lines), "layers": len(layers), "processed": len(done), "rate": rate, "wall": wall,
+            "passed": snap["counters"]["passed_reasons"], "peak_mb": peak,
+            "worst": (done[worst]["index"], done[worst]["time_ms"], done[worst]["estimated_print_s"],
+                      ratios[worst]) if done else None,
+            "median_ratio": statistics.median(ratios) if ratios else float("nan"),
+            "max_ms": max((e["time_ms"] for e in done), default=0.0)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--lines", type=int, default=20000)
     ap.add_argument("--trials", type=int, default=10)
+    ap.add_argument("--only-kitten", action="store_true")
     args = ap.parse_args()
+    kitten = (os.path.join(ROOT, "bench", "out", "kitten60_h0.4_n0.6_prusa.gcode"),
+              os.path.join(ROOT, "bench", "out", "kitten60.stl"))
+    if args.only_kitten:
+        return print_kitten(kitten)
     t = throughput(args.lines)
-    print(f"pass-through, {args.lines} lines, instant-ok printer (best of 2, alternating runs):")
+    print(f"pass-through, {args.lines} lines, instant-ok printer (best of 3, alternating runs):")
     print(f"  ping-pong host (OctoPrint), direct pty pair     {t['direct']:9.0f} lines/s")
     print(f"  ping-pong host through the daemon               {t['daemon']:9.0f} lines/s   ratio {t['daemon'] / t['direct']:.2f}")
     print(f"  8 lines in flight, direct pty pair              {t['direct_w8']:9.0f} lines/s")
@@ -291,6 +351,22 @@ def main() -> None:
     mesh = "3DBenchy 225k triangles" if os.path.exists(BENCHY) else "no mesh"
     print(f"daemon memory with {mesh} loaded, after 5000 lines: RSS {mem['rss_mb']:.0f} MB, "
           f"peak {mem['peak_mb']:.0f} MB  (target < 250 MB)")
+    print_kitten(kitten)
+
+
+def print_kitten(kitten: tuple[str, str]) -> None:
+    if not all(os.path.exists(p) for p in kitten):
+        print("Kitten job: bench/out/kitten60* missing (run bench/make_jobs.py kitten); skipped")
+        return
+    k = asyncio.run(_kitten(*kitten))
+    print(f"Kitten job through the daemon with its mesh (auto placement), daemon on one core: "
+          f"{k['lines']} lines, {k['layers']} layers ({k['processed']} processed, passed {k['passed']}), "
+          f"host {k['rate']:.0f} lines/s, {k['wall']:.1f} s")
+    if k["worst"]:
+        i, ms, est, r = k["worst"]
+        print(f"  per layer: processing / estimated print time median {k['median_ratio'] * 100:.2f} %, "
+              f"worst layer {i}: {ms:.0f} ms for {est:.1f} s = {r * 100:.2f} %  (target < 10 %); "
+              f"slowest layer {k['max_ms']:.0f} ms; daemon peak {k['peak_mb']:.0f} MB")
 
 
 if __name__ == "__main__":

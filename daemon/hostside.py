@@ -82,6 +82,17 @@ class HostSide:
         """Send one line to the host (newline added)."""
         self._write(text.encode("ascii", "replace") + b"\n")
 
+    def cork(self) -> None:
+        """Collect output until uncork(): one write for a batch of answers."""
+        if self._cork is None:
+            self._cork = bytearray()
+
+    def uncork(self) -> None:
+        if self._cork is not None:
+            data, self._cork = bytes(self._cork), None
+            if data:
+                self._write(data)
+
     def release_oks(self, n: int | None = None) -> int:
         """Send up to n withheld oks (all if None); returns how many were sent."""
         k = self.owed_oks if n is None else min(n, self.owed_oks)
@@ -156,7 +167,7 @@ class HostSide:
         if len(self._inbuf) > MAX_LINE:
             lines.append(self._inbuf)
             self._inbuf = b""
-        self._cork = bytearray()   # answers to this batch of lines go out in one write
+        self.cork()   # answers to this batch of lines go out in one write
         try:
             for raw in lines:
                 try:
@@ -165,9 +176,7 @@ class HostSide:
                     log.exception("host line %r", raw[:80])
                     self.errors += 1
         finally:
-            data, self._cork = bytes(self._cork), None
-            if data:
-                self._write(data)
+            self.uncork()
 
     def handle_line(self, raw: bytes) -> None:
         if b"M112" in raw and lineproto.has_m112(raw):

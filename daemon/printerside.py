@@ -41,6 +41,7 @@ class PrinterHandler(Protocol):
     def printer_answer(self, line: str) -> None: ...            # the ok line answering an immediate
     def printer_lost(self, reason: str) -> None: ...            # reset / halt / port gone: abort job
     def printer_progress(self) -> None: ...                     # lines were acked: more may be pulled
+    def printer_batch(self, begin: bool) -> None: ...           # around each batch of printer lines
 
 
 @dataclass
@@ -294,16 +295,23 @@ class PrinterSide:
         self._last_rx = time.monotonic()
         lines = (self._inbuf + data).split(b"\n")
         self._inbuf = lines.pop()[-4096:]
+        self.handler.printer_batch(True)
+        try:
+            self._lines(lines)
+        finally:
+            self.handler.printer_batch(False)
+
+    def _lines(self, lines: list[bytes]) -> None:
         for raw in lines:
-            if raw[:2] == b"ok" and len(raw) <= 3:   # the common case, kept cheap
-                self._on_ok("ok")
-                continue
-            text = raw.decode("ascii", "replace").strip().strip("\x00")
-            if text:
-                try:
+            try:
+                if raw[:2] == b"ok" and len(raw) <= 3:   # the common case, kept cheap
+                    self._on_ok("ok")
+                    continue
+                text = raw.decode("ascii", "replace").strip().strip("\x00")
+                if text:
                     self.handle_line(text)
-                except Exception:   # a garbled answer must not stop the printer side
-                    log.exception("printer line %r", text[:80])
+            except Exception:   # a garbled answer must not stop the printer side
+                log.exception("printer line %r", raw[:80])
 
     def _vanished(self, reason: str) -> None:
         was = self.state

@@ -240,6 +240,13 @@ class Daemon:
     def printer_progress(self) -> None:
         self._release()
 
+    def printer_batch(self, begin: bool) -> None:
+        # what a batch of printer lines makes us tell the host goes out in one write
+        if begin:
+            self.host.cork()
+        else:
+            self.host.uncork()
+
     def printer_lost(self, reason: str) -> None:
         while self.host.waiting_answers:   # immediates the printer will never answer now
             self._answer_locally("")
