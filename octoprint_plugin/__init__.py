@@ -9,7 +9,9 @@ Events handled:
 - FileAdded: a G-code with a mesh (or a mesh with waiting G-codes) is queued for processing;
 - FileRemoved: forget a G-code waiting for its mesh;
 - PrintStarted: send the job's mesh to the daemon (or clear it, for already processed files);
-- PrintCancelling / PrintPaused / PrintResumed: tell the daemon (cancel / pause / resume).
+- PrintCancelling / PrintPaused / PrintResumed: tell the daemon (cancel / pause / resume);
+  the pause is sent once OctoPrint is Paused (see _wait_paused), the cancel as soon as
+  OctoPrint starts cancelling, before its cancel script, so the script is not dropped.
 """
 from __future__ import annotations
 
@@ -86,11 +88,10 @@ class SublayerPlugin(
         return {"admin": [["daemon", "token"]]}
 
     def on_settings_save(self, data: Dict[str, Any]) -> Dict[str, Any]:
-        if "mode" in data and data["mode"] not in config.MODES:
-            raise ValueError(f"setting mode: {data['mode']!r} is not one of {config.MODES}")
-        naming = data.get("output_naming")
-        if naming is not None and naming not in config.OUTPUT_NAMING:
-            raise ValueError(f"setting output_naming: {naming!r} is not one of {config.OUTPUT_NAMING}")
+        data, errors = config.normalise(data)
+        for message in errors:
+            self._logger.warning("Settings: %s (kept the previous value)", message)
+            self._send({"type": "error", "message": message + " (kept the previous value)"})
         return octoprint.plugin.SettingsPlugin.on_settings_save(self, data)
 
     def _mode(self) -> str:
@@ -353,6 +354,8 @@ class SublayerPlugin(
             return
 
         def post() -> None:
+            if action == "pause" and not self._wait_paused():
+                return
             try:
                 self._daemon().job(action)
             except DaemonError as e:
@@ -360,6 +363,23 @@ class SublayerPlugin(
                 self._send({"type": "error", "message": f"daemon {action}: {e}"})
 
         self._sender.submit(None, post)
+
+    def _wait_paused(self, timeout: float = 60.0) -> bool:
+        """Wait until OctoPrint has finished pausing; False if it resumed or stopped instead.
+
+        PrintPaused fires when OctoPrint starts pausing, with a line still in flight whose ok
+        it needs before it is Paused. Holding the daemon's buffer before that ok could leave
+        the daemon without room to accept the line and OctoPrint stuck in "Pausing".
+        """
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self._printer.is_paused():
+                return True
+            if not self._printer.is_pausing():
+                return False
+            time.sleep(0.02)
+        self._logger.warning("OctoPrint still pausing after %.0f s; daemon not paused", timeout)
+        return False
 
     def _refresh_daemon_status(self) -> None:
         try:

@@ -8,7 +8,7 @@ not override the width the core reads from the G-code header.
 from __future__ import annotations
 
 import copy
-from typing import Any, Dict
+from typing import Any, Dict, List, Tuple
 
 MODES = ("upload", "live", "both")
 OUTPUT_NAMING = ("suffix", "replace")
@@ -77,6 +77,32 @@ def _coerce(value: Any, default: Any, key: str) -> Any:
             return int(number)
         return number
     return value
+
+
+def normalise(data: Dict[str, Any]) -> Tuple[Dict[str, Any], List[str]]:
+    """Settings as posted by the dialog (numbers arrive as strings) with the core's types.
+
+    Returns the cleaned data and one message per value that was refused (and left out, so the
+    stored value stays what it was).
+    """
+    clean = copy.deepcopy(data)
+    errors: List[str] = []
+    for key, allowed in (("mode", MODES), ("output_naming", OUTPUT_NAMING)):
+        if key in clean and clean[key] not in allowed:
+            errors.append(f"setting {key}: {clean.pop(key)!r} is not one of {', '.join(allowed)}")
+    for section, defaults in CORE_DEFAULTS.items():
+        given = clean.get(section)
+        if not isinstance(given, dict):
+            continue
+        for key in list(given):
+            if key not in defaults or given[key] is None or given[key] == "":
+                continue
+            try:
+                given[key] = _coerce(given[key], defaults[key], f"{section}.{key}")
+            except ValueError as e:
+                errors.append(str(e))
+                del given[key]
+    return clean, errors
 
 
 def core_config(settings: Dict[str, Any]) -> Dict[str, Any]:

@@ -249,7 +249,13 @@ class DaemonInThread:
     def __init__(self, config: Dict[str, Any], api_port: int, token: str, state_dir: str) -> None:
         import copy
 
-        self.config = copy.deepcopy(config)
+        from sublayer.core.config import merge
+
+        # The daemon runs on the complete, validated config, as `sublayer serve` gives it.
+        partial = copy.deepcopy(config)
+        group = partial.get("host", {}).pop("group", "dialout")  # None: keep the pty's group
+        self.config = merge(partial, source="test daemon config")
+        self.config["host"]["group"] = group
         self.config["api"] = {"bind": "127.0.0.1", "port": api_port, "token": token,
                               "public_reads": False, "max_upload": 64, "state_dir": state_dir}
         self.url = f"http://127.0.0.1:{api_port}"

@@ -306,7 +306,8 @@ def test_upload_pair_is_processed_once_beside_the_untouched_original(fresh):
     assert stats["lines_out"] > 0 and stats["e_out"] > 0
     assert fresh.meta(source)["output"] == out
     kinds = [m["type"] for m in fresh.messages]
-    assert kinds[0] == "queued" and kinds[-1] == "done" and "progress" in kinds
+    assert kinds[0] == "queued" and kinds[-1] == "done"
+    assert any(m["type"] == "progress" and m["progress"] > 0 for m in fresh.messages)  # from the core
     assert fresh.of_type("done")[0]["path"] == out
 
     # Never twice: not the result, not the same source again, not a copy of the result.
@@ -408,3 +409,18 @@ def test_live_events_do_nothing_unless_printing_through_the_daemon(fresh):
         fresh.plugin.on_event(event, {"path": "x.gcode", "origin": "local"})
     assert fresh.plugin._sender.join(10)
     assert fresh.messages == []
+
+
+def test_settings_from_the_dialog_are_stored_with_their_types(fresh):
+    fresh.plugin.on_settings_save({"nozzle": {"outer_diameter": "1.3", "width": "wide"},
+                                   "order": {"enabled": False, "time_budget": "80"}})
+    assert fresh.settings.get(["plugins", "sublayer", "nozzle", "outer_diameter"]) == 1.3
+    assert fresh.settings.get(["plugins", "sublayer", "nozzle", "width"]) == 0.8  # refused, kept
+    assert fresh.settings.get(["plugins", "sublayer", "order", "time_budget"]) == 80
+    assert fresh.settings.get(["plugins", "sublayer", "order", "enabled"]) is False
+    assert [m["type"] for m in fresh.messages] == ["error"]
+    assert "nozzle.width" in fresh.messages[0]["message"]
+    fresh.plugin.on_settings_save({"mode": "sometimes", "output_naming": "replace"})
+    assert fresh.settings.get(["plugins", "sublayer", "mode"]) == "upload"
+    assert fresh.settings.get(["plugins", "sublayer", "output_naming"]) == "replace"
+    assert "setting mode" in fresh.messages[-1]["message"]
