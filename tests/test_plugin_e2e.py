@@ -275,6 +275,9 @@ def live(server, tmp_path_factory):
         first = len(peer.received)
         start("dome_live")
         record["mesh"] = daemon.status()["job"]["mesh"]
+        server.plugin_status()  # the first read starts a refresh of the daemon's status
+        record["proxied"] = wait_for(lambda: server.plugin_status()["daemon"].get("status"), 10, 0.1,
+                                     "the daemon's status through the plugin")
         wait_for(lambda: len(_extrusions(peer.received[first:])) > 50, 20, 0.02, "the dome at the printer")
         server.post("/api/job", json={"command": "pause", "action": "pause"})
         record["paused"] = wait_for(lambda: daemon.status()["job"]["paused"], 10, 0.05, "daemon paused")
@@ -293,6 +296,18 @@ def live(server, tmp_path_factory):
         time.sleep(1.0)
         record["extrusions_at_2s"] = len(_extrusions(peer.received[first:]))
         record["total_extrusions"] = len(_extrusions(dome.splitlines()))
+
+        # Print 3, a file the plugin already processed (its marker line), named so that it would
+        # pair with wedge_live.stl: the daemon is told to pass it through, not to anti-alias again.
+        wait_for(lambda: state() == "Operational", 20, 0.1, "OctoPrint operational after the cancel")
+        (tmp / "wedge_live_done.gcode").write_text("; sublayer-processed source=x mesh=y\n" + wedge)
+        server.upload(str(tmp / "wedge_live_done.gcode"))
+        r = server.post("/api/files/local/wedge_live_done.gcode", json={"command": "select", "print": True})
+        assert r.status_code == 204, r.text
+        record["processed_mesh"] = wait_for(lambda: "cleared" if daemon.status()["job"]["mesh"] is None else None,
+                                            10, 0.05, "the daemon's mesh cleared")
+        server.post("/api/job", json={"command": "cancel"})
+        wait_for(lambda: state() == "Operational", 20, 0.1, "OctoPrint operational after the second cancel")
         server.post("/api/connection", json={"command": "disconnect"})
     finally:
         server.post("/api/settings", json={"plugins": {"sublayer": {"mode": "upload"}}})
@@ -310,6 +325,11 @@ def test_live_mode_offers_the_daemon_link(server, live):
 def test_print_start_sends_the_mesh_and_pause_resume_reach_the_daemon(live):
     assert live["mesh"]["name"] == "dome_live.stl"
     assert live["paused"] and live["resumed"]
+    assert live["proxied"]["job"]["mesh"]["name"] == "dome_live.stl"  # the tab's status source
+
+
+def test_a_processed_file_is_not_anti_aliased_again_by_the_daemon(live):
+    assert live["processed_mesh"] == "cleared"
 
 
 def test_cancel_drops_the_daemon_buffer_and_stops_the_printer_within_a_second(live):

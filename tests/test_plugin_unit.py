@@ -424,3 +424,14 @@ def test_settings_from_the_dialog_are_stored_with_their_types(fresh):
     assert fresh.settings.get(["plugins", "sublayer", "mode"]) == "upload"
     assert fresh.settings.get(["plugins", "sublayer", "output_naming"]) == "replace"
     assert "setting mode" in fresh.messages[-1]["message"]
+
+
+def test_daemon_client_errors_are_one_line_and_name_the_daemon():
+    from octoprint_sublayer.daemon_client import DaemonClient, DaemonError
+
+    with pytest.raises(DaemonError, match=r"daemon at http://127.0.0.1:9 unreachable"):
+        DaemonClient("http://127.0.0.1:9", timeout=1).status()
+    with pytest.raises(DaemonError, match="daemon.url"):
+        DaemonClient("").status()
+    with pytest.raises(ValueError, match="stop"):
+        DaemonClient("http://127.0.0.1:9").job("stop")
