@@ -265,6 +265,19 @@ def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, round
     return runs
 
 
+def _near_paths(ps: PathSet, touched: np.ndarray, others: np.ndarray, r: float) -> np.ndarray:
+    """The paths among `others` with a vertex within r of a vertex of `touched`: the only
+    untouched neighbours the graph needs."""
+    if len(others) == 0 or len(touched) == 0:
+        return np.zeros(0, np.int64)
+    path_of_v = np.repeat(np.arange(len(ps)), np.diff(ps.off))
+    tv = np.isin(path_of_v, touched)
+    ov = np.nonzero(np.isin(path_of_v, others))[0]
+    grid = PointGrid(ps.xyz[tv, :2], np.ones(int(tv.sum())), r)
+    hit = grid.max_within(ps.xyz[ov, :2], r, default=0.0) > 0
+    return np.unique(path_of_v[ov[hit]])
+
+
 def _whole(ps: PathSet, paths: np.ndarray | None) -> list:
     if paths is None:
         return []
@@ -848,8 +861,9 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         # Split only where either order would plough by more than the tolerance (against
         # touched and untouched neighbours); order by anything beyond half of it.
         un = pin[~ps.touched[pin]]
-        runs = split_all(ps, tin, params, 2 * band, fixed=un)
-        fixed_runs = _whole(ps, un)
+        near = _near_paths(ps, tin, un, interference.eps(params.w, params.tau, params.alpha_deg, ps.h) + params.w)
+        runs = split_all(ps, tin, params, 2 * band, fixed=near)
+        fixed_runs = _whole(ps, near)
         nT = len(runs)
         allp, pmap = _pieces(ps, runs + fixed_runs)
         src_e, dst_e, conflicts, wts = constraint_edges(allp, params, band)
