@@ -178,6 +178,7 @@ class SublayerPlugin(
         if mesh is None:
             with self._lock:
                 self._waiting[path] = names
+            self._send({"type": "waiting", "path": path, "objects": names})
             return
         self.queue_processing(path, mesh)
 
@@ -239,12 +240,14 @@ class SublayerPlugin(
         def progress(fraction: float) -> None:
             now = time.monotonic()
             pct = max(0.0, min(100.0, 100.0 * float(fraction)))
-            self._progress[job.gcode] = pct
+            with self._lock:
+                self._progress[job.gcode] = pct
             if now - last[0] >= _PROGRESS_INTERVAL_S:
                 last[0] = now
                 self._send({"type": "progress", "path": job.gcode, "progress": round(pct, 1)})
 
-        self._progress[job.gcode] = 0.0
+        with self._lock:
+            self._progress[job.gcode] = 0.0
         self._send({"type": "progress", "path": job.gcode, "progress": 0.0})
         try:
             result = run_job(job, self._file_manager, self.get_plugin_data_folder(), progress)
@@ -265,7 +268,8 @@ class SublayerPlugin(
             self._send({"type": "error", "path": job.gcode, "mesh": job.mesh, "message": message})
             return
         finally:
-            self._progress.pop(job.gcode, None)
+            with self._lock:
+                self._progress.pop(job.gcode, None)
         done = {"type": "done", "path": result["path"], "source": job.gcode, "mesh": job.mesh,
                 "stats": result["stats"], "wall_s": result["wall_s"]}
         self._logger.info("Processed %s -> %s in %.2f s", job.gcode, result["path"], result["wall_s"])
@@ -405,11 +409,12 @@ class SublayerPlugin(
         with self._lock:
             results = list(self._results)
             waiting = sorted(self._waiting)
+            progress = dict(self._progress)
         return flask.jsonify(
             version=__version__,
             mode=self._mode(),
             worker=self._worker.status(),
-            progress=dict(self._progress),
+            progress=progress,
             waiting=waiting,
             results=results,
             daemon=self._daemon_status,

@@ -325,6 +325,7 @@ def test_mesh_uploaded_after_its_gcode_starts_processing(fresh):
     fresh.add(LABELS_GCODE, "plate.gcode")  # pairs by its object labels only
     fresh.settle()
     assert fresh.of_type("queued") == []
+    assert fresh.of_type("waiting") == [{"type": "waiting", "path": "plate.gcode", "objects": ["two_wedges.stl"]}]
     assert fresh.plugin._waiting == {"plate.gcode": ["two_wedges.stl"]}
     fresh.add(os.path.join(MESHES, "two_wedges.stl"), "two_wedges.stl")
     fresh.settle()

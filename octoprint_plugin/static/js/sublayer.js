@@ -102,6 +102,8 @@ $(function () {
                 if (data.path) { delete p[data.path]; self.progress(p); }
                 self.results.unshift(data);
                 new PNotify({title: "Sublayer", text: data.message, type: "error", hide: false});
+            } else if (data.type === "waiting") {
+                new PNotify({title: "Sublayer", text: "No mesh for " + data.path + " yet: upload it with the same name, or pair it in the Sublayer tab", type: "info"});
             } else if (data.type === "live") {
                 new PNotify({title: "Sublayer", text: data.mesh ? "Daemon anti-aliases " + data.path + " with " + data.mesh : "Daemon passes " + data.path + " through unmodified", type: "info"});
             }
