@@ -485,8 +485,12 @@ def check_fit(
     tol: float = 1.0,
     name: str = "mesh",
     gcode_name: str = "gcode",
+    partial: bool = False,
 ) -> None:
     """Refuse a placed mesh that is not the one the G-code was sliced from.
+
+    partial=True: the layers are only the first few of a print still arriving (the live
+    daemon), so only the per-layer sections are compared, not the whole object's size.
 
     layers_z (L,): layer top z; layers_xy_min/max (L,2): XY extents of that layer's object
     extrusion (perimeters included; skirt, brim, support, wipe tower excluded). ``tol`` (mm) is
@@ -512,6 +516,8 @@ def check_fit(
 
     # layer heights: the first layer sits on the bed at z = 0 (every slicer's frame)
     h = np.diff(z, prepend=0.0)
+    if partial and len(z) > 1:
+        h[0] = h[1]
     nominal = float(np.median(h[1:])) if len(z) > 1 else float(z[0])
     if not nominal > 0:
         nominal = 0.2
@@ -529,7 +535,7 @@ def check_fit(
     mesh_fp, ext_fp = _size(*mesh_size[:2]), _size(*ext_size[:2])
     head = f"{name} does not match {gcode_name}:"
 
-    if np.any(np.abs(mesh_size - ext_size) > size_tol):
+    if not partial and np.any(np.abs(mesh_size - ext_size) > size_tol):
         cause = _diagnose(mesh_size, ext_size, size_tol)
         if np.all(np.abs(mesh_size[:2] - ext_size[:2]) <= size_tol[:2]):
             raise MeshError(
@@ -543,7 +549,7 @@ def check_fit(
 
     mesh_c = np.array([*(lo3[:2] + hi3[:2]) / 2, lo3[2]])
     ext_c = np.array([*(ext_lo + ext_hi) / 2, z_bottom])
-    if np.any(np.abs(mesh_c - ext_c) > np.array([tol, tol, height_tol])):
+    if not partial and np.any(np.abs(mesh_c - ext_c) > np.array([tol, tol, height_tol])):
         d = mesh_c - ext_c
         raise MeshError(
             f"{head} mesh footprint {mesh_fp} centred at ({_fmt(mesh_c[0])}, {_fmt(mesh_c[1])}) "

@@ -197,6 +197,16 @@ def _summary(program: Program, out: list[str], per_layer: list[dict], seconds: f
     return s
 
 
+def print_times(program: Program, out: list[str], config: dict) -> dict:
+    """Estimated print time before and after, with the file's own machine limits."""
+    from .printtime import Limits, estimate
+    limits = Limits.from_config(config)
+    t_in = estimate(program, limits).total
+    t_out = estimate(parse(out, name=program.name, start=program.start), limits).total
+    return {"time_in_s": float(t_in), "time_out_s": float(t_out),
+            "time_ratio": float(t_out / t_in) if t_in > 0 else 1.0}
+
+
 def read_text(path: str) -> str:
     try:
         with open(path, "rb") as fh:
@@ -251,6 +261,7 @@ def process_file(gcode_path: str, mesh_path: str, out_path: str, config: dict | 
     t2 = time.perf_counter()
     text = join(out, program.crlf)
     write_atomic(out_path, text)
+    stats.update(print_times(program, out, cfg))
     stats["t_write_file"] = time.perf_counter() - t2
     stats["t_parse"] = t_parse
     stats["t_mesh"] = t_mesh

@@ -203,24 +203,26 @@ class StreamEngine:
         zs = np.array([s[0] for s in self._samples])
         lo = np.array([s[1] for s in self._samples])
         hi = np.array([s[2] for s in self._samples])
-        mv = self.prep.mesh.vertices + np.array([0.0, 0.0, self.prep.z_shift])
-        # Slicers cut at mid-layer; compare there.
+        mesh = self.prep.mesh
+        mv = mesh.vertices + np.array([0.0, 0.0, self.prep.z_shift])
+        # Slicers cut at mid-layer: the XY offset is where the mesh's sections at those
+        # heights line up with the extrusion's extents.
         hs = np.diff(np.concatenate([[zs[0] - (zs[1] - zs[0])], zs]))
-        slo, shi = mesh_mod.section_extents(mv, self.prep.mesh.faces, zs - hs / 2)
+        slo, shi = mesh_mod.section_extents(mv, mesh.faces, zs - hs / 2)
         ok = np.isfinite(slo[:, 0])
         if not ok.any():
-            self.placement_error = f"{self.prep.mesh.name}: no cross-section at the first layers' heights"
+            self.placement_error = f"{mesh.name}: no cross-section at the first layers' heights"
             log.warning("%s; passing the print through", self.placement_error)
             return
         off_xy = np.median(((lo + hi) / 2 - (slo + shi) / 2)[ok], axis=0)
-        size_mesh = (shi - slo)[ok]
-        size_ext = (hi - lo)[ok]
-        tol = 1.0 + self.params.w
-        if np.abs(size_mesh - size_ext).max() > tol:
-            i = int(np.argmax(np.abs(size_mesh - size_ext).max(axis=1)))
-            self.placement_error = (f"{self.prep.mesh.name} does not match the print: cross-section "
-                                    f"{size_mesh[i, 0]:.1f} x {size_mesh[i, 1]:.1f} mm, extrusion "
-                                    f"{size_ext[i, 0]:.1f} x {size_ext[i, 1]:.1f} mm at z {zs[ok][i]:.2f}")
+        offset = np.array([off_xy[0], off_xy[1], self.prep.z_shift])
+        placed = mesh_mod.place(mesh, "explicit", offset=offset)
+        try:
+            # The same check as offline, on the layers seen so far.
+            mesh_mod.check_fit(placed, zs, lo, hi, tol=1.0 + self.params.w, name=mesh.name,
+                               gcode_name="the print", partial=True)
+        except mesh_mod.MeshError as exc:
+            self.placement_error = str(exc)
             log.warning("%s; passing the print through", self.placement_error)
             return
         self._set_offset(np.array([off_xy[0], off_xy[1], 0.0]))

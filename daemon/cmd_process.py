@@ -74,6 +74,9 @@ def summary(s: dict, seconds: float) -> str:
         ("lines", f"{s['lines_in']:,} in, {s['lines_out']:,} out ({s['lines_out'] / max(1, s['lines_in']):.2f}x)"),
         ("extrusion", f"{s['e_in']:.2f} mm in, {s.get('e_out', 0):.2f} mm out"),
     ]
+    if "time_in_s" in s:
+        rows.append(("print time", f"{_hms(s['time_in_s'])} in, {_hms(s['time_out_s'])} out "
+                                   f"({s['time_ratio']:.3f}x, estimated)"))
     for key, label in (("subpaths", "subpaths"), ("cycles_broken", "cycles broken"),
                        ("seams_before", "seams before"), ("seams_after", "seams after"),
                        ("ploughs", "ploughs"), ("drags", "drags")):
@@ -84,3 +87,9 @@ def summary(s: dict, seconds: float) -> str:
                          f"write {s.get('t_write', 0):.2f}; {s.get('backend', '?')} ray casting)"))
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
+
+
+def _hms(seconds: float) -> str:
+    m, s = divmod(int(round(seconds)), 60)
+    h, m = divmod(m, 60)
+    return f"{h}h{m:02d}m{s:02d}s" if h else f"{m}m{s:02d}s"
