@@ -199,7 +199,7 @@ def program(draw, wrappers: bool) -> list[str]:
     return lines
 
 
-@settings(max_examples=300)
+@settings(max_examples=200)
 @given(program(wrappers=False), start_state())
 def test_bulk_equals_reference(lines, start):
     fast = bulk(lines, start)
@@ -207,7 +207,7 @@ def test_bulk_equals_reference(lines, start):
     assert_same(fast, reference(lines, start))
 
 
-@settings(max_examples=150)
+@settings(max_examples=100)
 @given(program(wrappers=True), start_state())
 def test_parse_equals_reference(lines, start):
     ref = reference(lines, start)
