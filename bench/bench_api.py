@@ -57,7 +57,7 @@ def run_daemon_with_api(cfg: dict, ready) -> None:
     asyncio.run(main())
 
 
-def run_load(port: int, go, done_q, n_ws: int, n_requests: int) -> None:
+def run_load(port: int, go, done_q, n_ws: int, n_requests: int, sliced: bool = True) -> None:
     """n_ws WebSocket clients (dashboards) and n_requests GET /api/status over 10 connections."""
     import aiohttp
 
@@ -110,7 +110,10 @@ def run_load(port: int, go, done_q, n_ws: int, n_requests: int) -> None:
                         latencies.append(time.perf_counter() - t)
                         state["inflight"] -= 1
 
-            if n_requests:
+            if n_requests and not sliced:
+                on.set()
+                await asyncio.gather(*(worker() for _ in range(CLIENTS)))
+            elif n_requests:
                 toggler = asyncio.ensure_future(toggle(0))
                 await asyncio.gather(*(worker() for _ in range(CLIENTS)))
                 state["done"] = True
@@ -152,6 +155,27 @@ def stream(link: str, lines: list[str], done: Callable[[], bool]) -> list[float]
 
 def rate(stamps: list[float], t0: float, t1: float) -> float:
     return sum(1 for t in stamps if t0 <= t <= t1) / (t1 - t0)
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far (utime and stime in /proc/<pid>/stat)."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def idle_cost(pid: int, port: int, n_ws: int, n_requests: int) -> dict:
+    """The daemon's own CPU for a load with no print streaming: robust to the machine's noise."""
+    go, q = mp.Event(), mp.Queue()
+    load = mp.Process(target=run_load, args=(port, go, q, n_ws, n_requests, False), daemon=True)
+    load.start()
+    time.sleep(1.0)
+    c0 = cpu_seconds(pid)
+    go.set()
+    r = q.get(timeout=120)
+    c1 = cpu_seconds(pid)
+    load.join(10)
+    return {"cpu": c1 - c0, "seconds": r["t1"] - r["t0"], **r}
 
 
 def rate_in(stamps: list[float], windows: list[tuple[float, float]]) -> float:
@@ -213,6 +237,7 @@ def main() -> None:
         daemon.start()
         if not ready.wait(60):
             raise RuntimeError("daemon did not come up")
+        idle = {name: idle_cost(daemon.pid, port, n_ws, n_req) for name, n_ws, n_req in SCENARIOS}
         for _ in range(args.trials):
             for name, n_ws, n_req in SCENARIOS:
                 results[name].append(trial(port, cfg["host"]["link"], lines, args.quiet, n_ws, n_req))
@@ -220,6 +245,16 @@ def main() -> None:
         printer.terminate()
 
     share = args.max_share if args.max_share is not None else "default"
+    base = idle[SCENARIOS[0][0]]["cpu"] / idle[SCENARIOS[0][0]]["seconds"]
+    print("Daemon CPU with no print streaming (its own process, so other load on the machine does not count):")
+    for name, n_ws, n_req in SCENARIOS:
+        r = idle[name]
+        line = f"  {name:44s} {100 * r['cpu'] / r['seconds']:5.1f}% of a core over {r['seconds']:.1f} s"
+        if n_req:
+            extra = r["cpu"] - base * r["seconds"] - (idle[SCENARIOS[1][0]]["cpu"] / idle[SCENARIOS[1][0]]["seconds"] - base) * r["seconds"]
+            line += (f"; {1000 * extra / n_req:.2f} ms CPU per status request; p99 "
+                     f"{pct(r['lat'], 0.99) * 1000:.1f} ms")
+        print(line)
     print(f"API load vs host->printer throughput: daemon in pass-through with its API (api.max_share "
           f"{share}), ping-pong host, instant-ok printer; {args.trials} trials, median of ratios "
           f"rate under load / rate without, interleaved (target drop < 5%)")

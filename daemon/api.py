@@ -173,8 +173,9 @@ class LoopBudget:
     """
 
     # Loop time aiohttp spends on a request outside the handler (parsing, writing, the
-    # connection's callbacks): ~3x the handler's own on the 2-core x86 bench machine.
-    OVERHEAD = 0.0004
+    # connection's callbacks): bench_api.py measures 0.8 ms of daemon CPU per status request
+    # in all on the 2-core x86 bench machine, of which the handler is ~0.1 ms.
+    OVERHEAD = 0.0007
 
     def __init__(self, share: float, burst: float = 0.02) -> None:
         self.share, self.burst = max(1e-3, float(share)), burst
