@@ -29,7 +29,7 @@ class Scan:
     n_lines: int
     first: np.ndarray       # (n_lines,) uint8: first non-blank byte of each line (10 = blank line)
     first_pos: np.ndarray   # (n_lines,) offset of that byte in `buf`
-    buf: np.ndarray         # uint8 code buffer, padded with "\n\0\0\0"
+    buf: np.ndarray         # uint8 code buffer, padded with a newline and _WIN zero bytes
     letter: np.ndarray      # (W,) uint8 letter of each word
     line: np.ndarray        # (W,) line of each word
     value: np.ndarray       # (W,) float value, as float(text) gives it
@@ -40,9 +40,13 @@ def _skip(buf: np.ndarray, pos: np.ndarray, blank: np.ndarray) -> np.ndarray:
     positions that sit on a blank beats a pass over the whole buffer."""
     pos = pos.copy()
     on = np.flatnonzero(blank[buf[pos]])
-    while len(on):
+    for _ in range(32):
+        if not len(on):
+            return pos
         pos[on] += 1
         on = on[blank[buf[pos[on]]]]
+    solid = np.flatnonzero(~blank[buf])          # long runs: one pass over the buffer instead
+    pos[on] = solid[np.searchsorted(solid, pos[on])]
     return pos
 
 
@@ -89,7 +93,7 @@ def scan(code: str) -> Scan | None:
     edge = np.flatnonzero(numch[1:] != numch[:-1]) + 1
     if numch[0]:
         edge = np.concatenate([[0], edge])
-    end_of = np.zeros(len(buf), np.int64)     # token start -> one past its end
+    end_of = np.zeros(len(buf), np.int32 if len(buf) < 2**31 else np.int64)   # token start -> its end
     end_of[edge[0::2]] = edge[1::2]            # the buffer ends in "\0": every token ends
     dots = np.concatenate([np.flatnonzero(buf == _DOT), [len(buf)] * 2])
 

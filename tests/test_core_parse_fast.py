@@ -242,3 +242,11 @@ def test_fmt_array_matches_fmt_of_rounded(values, digits):
     want = [s.rstrip("0").rstrip(".") if "." in s else s for s in np.char.mod(f"%.{digits}f", r).tolist()]
     assert gcode.fmt_array(np.asarray(values, float), digits) == want
     assert all(s == gcode.fmt(float(x), digits) for s, x in zip(want, r))
+
+
+def test_long_blank_runs():
+    lines = ["G1" + " " * 100 + "X" + " " * 80 + "5 E.1", " " * 300 + "G1 Y2", "M83", "\t" * 50 + "G92 E0"]
+    fast = bulk(lines)
+    assert fast is not None
+    assert_same(fast, reference(lines))
+    assert fast.xyz[0, 0] == 5.0 and fast.kind[1] == gcode.MOVE
