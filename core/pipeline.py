@@ -197,12 +197,12 @@ def _summary(program: Program, out: list[str], per_layer: list[dict], seconds: f
     return s
 
 
-def print_times(program: Program, out: list[str], config: dict) -> dict:
+def print_times(program: Program, out_program: Program, config: dict) -> dict:
     """Estimated print time before and after, with the file's own machine limits."""
     from .printtime import Limits, estimate
     limits = Limits.from_config(config)
     t_in = estimate(program, limits).total
-    t_out = estimate(parse(out, name=program.name, start=program.start), limits).total
+    t_out = estimate(out_program, limits).total
     return {"time_in_s": float(t_in), "time_out_s": float(t_out),
             "time_ratio": float(t_out / t_in) if t_in > 0 else 1.0}
 
@@ -239,7 +239,8 @@ def write_atomic(path: str, text: str) -> None:
 
 def process_file(gcode_path: str, mesh_path: str, out_path: str, config: dict | None = None,
                  transform: str = "auto", progress: Callable[[float], None] | None = None,
-                 reorder: bool = True, backend: str = "auto", overrides: dict | None = None) -> dict:
+                 reorder: bool = True, backend: str = "auto", overrides: dict | None = None,
+                 check: bool = True) -> dict:
     """Anti-alias a G-code file against its mesh and write the result atomically.
 
     Raises SublayerError with a one-line message for bad input, including a mesh that does not
@@ -261,7 +262,16 @@ def process_file(gcode_path: str, mesh_path: str, out_path: str, config: dict | 
     t2 = time.perf_counter()
     text = join(out, program.crlf)
     write_atomic(out_path, text)
-    stats.update(print_times(program, out, cfg))
+    out_program = parse(out, name=out_path, start=program.start)
+    stats.update(print_times(program, out_program, cfg))
+    if check:
+        # Replay the output with the nozzle's shape: ploughs and drags, the proof of the ordering.
+        from .interference import check_program
+        t3 = time.perf_counter()
+        r = check_program(out_program, params, cfg["order"]["plough_tolerance"])
+        stats.update({k: r[k] for k in ("ploughs", "drags", "ploughs_per_10k", "drags_per_10k",
+                                        "plough_max", "drag_max")})
+        stats["t_check"] = time.perf_counter() - t3
     stats["t_write_file"] = time.perf_counter() - t2
     stats["t_parse"] = t_parse
     stats["t_mesh"] = t_mesh

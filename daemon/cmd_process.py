@@ -42,6 +42,7 @@ def register(sub) -> None:
     p.add_argument("--no-reorder", action="store_true", help="do not reorder paths (for comparisons)")
     p.add_argument("--backend", default="auto", choices=["auto", "numpy", "embree"], help="ray casting backend")
     p.add_argument("--stats", help="write statistics as JSON to this file")
+    p.add_argument("--no-check", action="store_true", help="skip replaying the output for ploughs and drags")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
     add_common(p)
     p.set_defaults(func=run)
@@ -54,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     stats = process_file(args.gcode, args.mesh, args.output, config=cfg, transform=args.transform,
                          progress=bar.update if bar else None, reorder=not args.no_reorder,
-                         backend=args.backend, overrides=overrides)
+                         backend=args.backend, overrides=overrides, check=not args.no_check)
     if bar:
         bar.close()
     for w in stats.get("warnings", []):
@@ -78,13 +79,19 @@ def summary(s: dict, seconds: float) -> str:
         rows.append(("print time", f"{_hms(s['time_in_s'])} in, {_hms(s['time_out_s'])} out "
                                    f"({s['time_ratio']:.3f}x, estimated)"))
     for key, label in (("subpaths", "subpaths"), ("cycles_broken", "cycles broken"),
-                       ("seams_before", "seams before"), ("seams_after", "seams after"),
-                       ("ploughs", "ploughs"), ("drags", "drags")):
+                       ("seams_before", "seams before"), ("seams_after", "seams after")):
         if key in s:
             rows.append((label, f"{s[key]:,}"))
+    if "t_order_p50" in s:
+        rows.append(("ordering per layer", f"p50 {s['t_order_p50'] * 1e3:.0f} ms, p99 {s['t_order_p99'] * 1e3:.0f} ms, "
+                                           f"max {s['t_order_max'] * 1e3:.0f} ms"))
+    for key, label in (("ploughs", "ploughs"), ("drags", "drags")):
+        if key in s:
+            rows.append((label, f"{s[key]:,} ({s[key + '_per_10k']:.1f} per 10k samples, deepest "
+                                f"{s['plough_max' if key == 'ploughs' else 'drag_max']:.3f} mm)"))
     rows.append(("time", f"{seconds:.2f} s (parse {s.get('t_parse', 0):.2f}, mesh {s.get('t_mesh', 0):.2f}, "
                          f"anti-alias {s.get('t_antialias', 0):.2f}, order {s.get('t_order', 0):.2f}, "
-                         f"write {s.get('t_write', 0):.2f}; {s.get('backend', '?')} ray casting)"))
+                         f"write {s.get('t_write', 0):.2f}, check {s.get('t_check', 0):.2f}; {s.get('backend', '?')} ray casting)"))
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
 
