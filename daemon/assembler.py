@@ -127,9 +127,15 @@ class Assembler:
         return sum(1 for s in self.segments if s.index is not None)
 
     def has_room(self) -> bool:
+        return self.room() > 0
+
+    def room(self) -> int:
+        """How many more host lines fit before the buffer is full."""
         if self.engine is None:
-            return self.buffered <= PASS_AHEAD
-        return self.buffered < self.max_lines and self.layers_buffered < self.max_layers
+            return PASS_AHEAD + 1 - self.buffered
+        if self.layers_buffered >= self.max_layers:
+            return 0
+        return self.max_lines - self.buffered
 
     # ---- input ---------------------------------------------------------------------------
     def accept(self, line: str) -> bool:

@@ -267,8 +267,12 @@ class Daemon:
         self._release()
 
     def _release(self) -> None:
-        if self.host.owed_oks and self.assembler.has_room():
-            self.host.release_oks(1 if self.assembler.engine is None else None)
+        # as many withheld oks as lines fit: a host with several lines in flight is never left
+        # waiting for an ok after the buffer drained
+        if self.host.owed_oks:
+            room = self.assembler.room()
+            if room > 0:
+                self.host.release_oks(room)
 
     def _on_layer(self, info: dict) -> None:
         detail = {k: info[k] for k in ("index", "before", "after")}

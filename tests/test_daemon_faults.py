@@ -143,6 +143,22 @@ async def test_character_counting_with_resends(tmp_path):
         printer.close()
 
 
+@pytest.mark.parametrize("engine", [False, True])
+async def test_host_with_several_lines_in_flight_never_waits_forever(tmp_path, engine):
+    cfg = harness.daemon_config(tmp_path, printer={"rx_buffer": 128}, buffer={"max_lines": 40})
+    printer = RawPrinter(cfg["printer"]["port"])
+    try:
+        async with harness.running_daemon(cfg, IdentityEngine if engine else None) as d:
+            host = await _start_host(cfg)
+            await asyncio.to_thread(host.print_window, JOB * 8, 8)
+            await harness.until(lambda: len(printer.received) >= 8 * len(JOB), 10, "job")
+            assert host.oks == 8 * len(JOB) + 1 and d.host.owed_oks == 0
+            host.close()
+        assert printer.received == JOB * 8
+    finally:
+        printer.close()
+
+
 async def test_printer_halt_aborts_and_is_relayed(tmp_path):
     cfg = harness.daemon_config(tmp_path)
     printer = RawPrinter(cfg["printer"]["port"])

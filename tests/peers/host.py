@@ -97,6 +97,24 @@ class SerialHost:
             n = self._after_send(n)
         return len(lines)
 
+    def print_window(self, lines: list[str], window: int, start: int = 1) -> None:
+        """Keep up to `window` lines without their ok (a streaming host); no fault handling."""
+        data = [numbered(n, c) for n, c in enumerate(lines, start)]
+        sent = acked = 0
+        deadline = time.monotonic() + self.timeout
+        while acked < len(data):
+            if sent < len(data) and sent - acked < window:
+                k = min(window - (sent - acked), len(data) - sent)
+                self.ser.write(b"".join(data[sent:sent + k]))
+                sent += k
+            line = self.readline(deadline)
+            if line.startswith("ok"):
+                acked += 1
+                self.oks += 1
+                deadline = time.monotonic() + self.timeout
+            elif line:
+                self.messages.append(line)
+
     def _after_send(self, n: int) -> int:
         """Read until the ok; a Resend: before it moves the pointer back."""
         deadline = time.monotonic() + self.timeout
