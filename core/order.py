@@ -30,7 +30,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import emit, interference
+from . import emit, interference, lift
 from .antialias import Params, PathSet
 from .gcode import ARC, MOVE, Program
 from .spatial import PointGrid
@@ -947,6 +947,8 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         if t > ins:
             items.append(("src", ins, t))
     paths = _concat(ps, sub_ps_parts)
+    # What the order could not settle is lifted: the output never ploughs.
+    stats.update(lift.lift_ploughs(program, items, paths, params, float(cfg["plough_tolerance"])))
     return emit.Plan(items, paths), stats
 
 

@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sublayer.core import antialias, emit, layers as layers_mod, order, pipeline
+from sublayer.core import antialias, emit, interference, layers as layers_mod, order, pipeline
 from sublayer.core import mesh as mesh_mod
 from sublayer.core.antialias import Params
 from sublayer.core.config import defaults
@@ -121,12 +121,13 @@ def test_ordering_removes_ploughs(processed, name):
     after = check_program(res[True][0], params, 0.02)
     print(name, "ploughs without reordering", before["ploughs"], "with", after["ploughs"])
     assert before["ploughs"] > 100                     # in place, the anti-aliased layers plough
-    if name == "dome":
-        assert after["ploughs"] == 0 and after["drags"] == 0
+    if name == "roof":
+        # Known gap: a few samples where the lift's per-layer replay and the whole-file replay
+        # judge a bead end at a strand joint differently (core.lift).
+        assert after["ploughs"] <= 5
     else:
-        # Known gap: a residue of shallow ploughs (< 0.11 mm) where cycles had to be broken.
-        assert after["ploughs"] <= before["ploughs"] / 4
-    assert after["drags"] <= before["drags"] + 5
+        assert after["ploughs"] == 0
+    assert after["drags"] == 0
     stats = res[True][1]
     assert stats["subpaths"] >= stats["layers_touched"]
     assert stats["seams_after"] >= 0 and stats["seams_before"] >= 0
@@ -301,3 +302,28 @@ def test_reversal_follows_the_role():
     assert not order.reversible("external perimeter", False)
     assert order.reversible("external perimeter", True)
     assert not order.reversible("", False)
+
+
+def test_the_lift_raises_a_piece_that_would_plough_and_nothing_else():
+    # Two parallel lines 0.8 mm apart: the first printed high, the second low beside it. Kept
+    # in this order (no reordering), the second ploughs; the lift raises it to the first's
+    # height less the tolerance, and leaves the first alone.
+    from sublayer.core import lift
+    text = gcode_layer([np.array([[0.0, 0.0], [10.0, 0.0]]), np.array([[10.0, 0.8], [0.0, 0.8]])])
+    field = lambda x, y: np.where(y < 0.4, 0.25, -0.1)
+    program, (a, b), ps, plan, _, _ = run_layer(text, field, reorder=False)
+    paths = antialias.PathSet(ps.z, ps.h, ps.line_start, ps.line_stop, ps.off, ps.xyz.copy(), ps.delta.copy(),
+                              ps.e, ps.f, ps.touched, ps.role, {})
+    items = list(plan.items)
+    params = Params()
+    before = interference.check_moves(*lift.layer_moves(program, items, paths)[:4], params.w, params.tau,
+                                      params.alpha_deg, 0.02)
+    assert before["ploughs"] > 0
+    z_first = paths.xyz[paths.path(0), 2].copy()
+    got = lift.lift_ploughs(program, items, paths, params, 0.02)
+    after = interference.check_moves(*lift.layer_moves(program, items, paths)[:4], params.w, params.tau,
+                                     params.alpha_deg, 0.02)
+    assert after["ploughs"] == 0 and got["ploughs_left"] == 0 and got["lifted"] > 0
+    assert np.array_equal(paths.xyz[paths.path(0), 2], z_first)
+    second = paths.xyz[paths.path(1), 2]
+    assert second.min() >= z_first.max() - 0.02 - 1e-9 and second.max() <= z_first.max()

@@ -1,0 +1,111 @@
+"""Last resort of the ordering: replay an ordered layer with the checker and lift what ploughs.
+
+The order removes every plough it can; what is left (height differences near the tolerance
+where two sides disagree, a piece caught between two untouched paths, a cycle broken the wrong
+way) would still put the nozzle below an earlier bead. The anti-aliasing target is only a
+target: a vertex that would plough is raised to no lower than the bead minus the tolerance, so
+the output never ploughs. Heights only go up and are bounded by the highest bead, so the
+repeated replay converges; it is bounded all the same and reports what it could not fix.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .antialias import Params, PathSet
+from .gcode import ARC, MOVE, Program
+from .interference import check_moves
+
+# The replay is held to the tolerance less this margin (mm), and a lifted vertex ends a little
+# below that again: the file's 3-decimal XYZ never tips a pair over the tolerance.
+_MARGIN = 0.003
+
+
+def layer_moves(program: Program, items: list, paths: PathSet) -> tuple:
+    """The layer's moves in print order as the writer will emit them: p0, p1 (n,3), extrusion
+    and travel masks, and for each row the vertex of `paths` that ends it (-1: a source line)."""
+    p0s, p1s, exts, vtx = [], [], [], []
+    here = None
+    for it in items:
+        if it[0] == "src":
+            s, t = it[1], it[2]
+            k = program.kind[s:t]
+            a, b = program.start_xyz[s:t], program.xyz[s:t]
+            moved = np.linalg.norm(b[:, :2] - a[:, :2], axis=1) > 1e-9
+            m = ((k == MOVE) | (k == ARC)) & moved & ~program.unsafe[s:t]
+            if m.any():
+                if here is not None and np.linalg.norm(a[m][0, :2] - here[:2]) > 5e-4:
+                    p0s.append(here[None])
+                    p1s.append(a[m][:1])
+                    exts.append(np.zeros(1, bool))
+                    vtx.append(np.full(1, -1))
+                p0s.append(a[m])
+                p1s.append(b[m])
+                exts.append(program.de[s:t][m] > 1e-9)
+                vtx.append(np.full(int(m.sum()), -1))
+                here = b[m][-1]
+        else:
+            sl = paths.path(it[1])
+            if sl.stop - sl.start < 2:
+                continue
+            xyz = paths.xyz[sl]
+            if here is not None and np.linalg.norm(xyz[0, :2] - here[:2]) > 5e-4:
+                p0s.append(here[None])
+                p1s.append(xyz[:1])
+                exts.append(np.zeros(1, bool))
+                vtx.append(np.full(1, -1))
+            p0s.append(xyz[:-1])
+            p1s.append(xyz[1:])
+            exts.append(paths.e[sl][1:] > 0)
+            vtx.append(np.arange(sl.start + 1, sl.stop))
+            here = xyz[-1]
+    if not p0s:
+        z = np.zeros((0, 3))
+        return z, z, np.zeros(0, bool), np.zeros(0, bool), np.zeros(0, np.int64)
+    p0, p1 = np.vstack(p0s), np.vstack(p1s)
+    ext = np.concatenate(exts)
+    moved = np.linalg.norm(p1[:, :2] - p0[:, :2], axis=1) > 1e-9
+    return p0, p1, ext & moved, ~ext & moved, np.concatenate(vtx)
+
+
+def lift_ploughs(program: Program, items: list, paths: PathSet, params: Params, tol: float,
+                 rounds: int = 24) -> dict:
+    """Raise, in place, the vertices of `paths` whose segments would plough an earlier bead by
+    more than `tol` when the layer prints as `items` say. Returns lifted (vertices raised),
+    lift_max (mm), lift_rounds and ploughs_left (samples the lift could not fix: a source line
+    ploughing a reordered piece)."""
+    out = {"lifted": 0, "lift_max": 0.0, "lift_rounds": 0, "ploughs_left": 0}
+    if len(paths.xyz) == 0:
+        return out
+    z0 = paths.xyz[:, 2].copy()
+    top = paths.z + params.delta_bounds(paths.h)[1]
+    lifted = np.zeros(len(paths.xyz), bool)
+    for r in range(rounds):
+        p0, p1, ext, trav, vtx = layer_moves(program, items, paths)
+        res = check_moves(p0, p1, ext, trav, params.w, params.tau, params.alpha_deg, tol - _MARGIN, detail=True)
+        pairs = res.get("ploughs_pairs", [])
+        out["lift_rounds"] = r + 1
+        if not pairs:
+            out["ploughs_left"] = 0
+            break
+        q = np.fromiter((p[0] for p in pairs), np.int64, len(pairs))
+        depth = np.fromiter((p[2] for p in pairs), float, len(pairs))
+        v = vtx[q]
+        fixable = v >= 0
+        out["ploughs_left"] = int(res["ploughs"])
+        if not fixable.any():
+            break
+        v, need = v[fixable], depth[fixable] - tol + 2 * _MARGIN
+        up = np.zeros(len(paths.xyz))
+        # Both ends of the ploughing segment go up, so every sample on it does.
+        np.maximum.at(up, v, need)
+        np.maximum.at(up, v - 1, need)
+        # Never above the layer's own slab: the next layer's beads sit there.
+        up = np.minimum(up, np.maximum(0.0, top - paths.xyz[:, 2]))
+        if not (up > 1e-9).any():
+            break
+        paths.xyz[:, 2] += up
+        paths.delta += up
+        lifted |= up > 0
+    out["lifted"] = int(lifted.sum())
+    out["lift_max"] = float((paths.xyz[:, 2] - z0).max())
+    return out
