@@ -47,7 +47,8 @@ def layer_moves(program: Program, items: list, paths: PathSet) -> tuple:
             sl = paths.path(it[1])
             if sl.stop - sl.start < 2:
                 continue
-            xyz = paths.xyz[sl]
+            # As the writer will print it (1 um): the checker's bead-end tests are that sharp.
+            xyz = np.round(paths.xyz[sl], 3)
             if here is not None and np.linalg.norm(xyz[0, :2] - here[:2]) > 5e-4:
                 p0s.append(here[None])
                 p1s.append(xyz[:1])

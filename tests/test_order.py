@@ -121,13 +121,7 @@ def test_ordering_removes_ploughs(processed, name):
     after = check_program(res[True][0], params, 0.02)
     print(name, "ploughs without reordering", before["ploughs"], "with", after["ploughs"])
     assert before["ploughs"] > 100                     # in place, the anti-aliased layers plough
-    if name == "roof":
-        # Known gap: a few samples where the lift's per-layer replay and the whole-file replay
-        # judge a bead end at a strand joint differently (core.lift).
-        assert after["ploughs"] <= 5
-    else:
-        assert after["ploughs"] == 0
-    assert after["drags"] == 0
+    assert after["ploughs"] == 0 and after["drags"] == 0
     stats = res[True][1]
     assert stats["subpaths"] >= stats["layers_touched"]
     assert stats["seams_after"] >= 0 and stats["seams_before"] >= 0
