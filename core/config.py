@@ -51,6 +51,8 @@ def _check(key: str, default: Any, value: Any, source: str) -> Any:
             raise ConfigError(key, f"must be within 0..1, got {value!r}", source)
         return float(value) if isinstance(default, float) else value
     if isinstance(default, str):
+        if value is None:        # "key:" with nothing after it: unset
+            return ""
         if not isinstance(value, (str, int, float)) or isinstance(value, bool):
             raise ConfigError(key, f"expected text, got {value!r}", source)
         return str(value)

@@ -240,7 +240,18 @@ class StreamEngine:
     def status(self) -> dict:
         return {"placed": self.engine is not None, "placement_error": self.placement_error,
                 "offset": None if self.engine is None else [float(v) for v in self.placed_offset],
-                **self.stats_total}
+                "layers_estimate": self._layers_estimate(), **self.stats_total}
+
+    def _layers_estimate(self) -> int | None:
+        """Layers in the whole print, from the mesh's height and the layer height so far."""
+        zs = [z for z in self.z_done if z]
+        if len(zs) < 3:
+            return None
+        h = float(np.median(np.diff(zs[-5:])))
+        top = float(self.prep.mesh.vertices[:, 2].max() + self.prep.z_shift)
+        if h <= 0:
+            return None
+        return max(self.index, int(round((top - zs[0]) / h)) + 1)
 
 
 def make_engine(mesh, transform: str = "auto", config: dict | None = None) -> StreamEngine:

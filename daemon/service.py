@@ -19,11 +19,14 @@ Public surface for the API (daemon/api.py) and the CLI:
 from __future__ import annotations
 
 import asyncio
+import os
 import logging
 import signal
 import time
 from collections import OrderedDict, deque
 from typing import Callable, Optional
+
+from sublayer.core import config as config_mod
 
 from . import lineproto, sdnotify
 from .assembler import Assembler, LayerEngine
@@ -100,7 +103,8 @@ class Daemon:
     def __init__(self, config: dict, mesh_path: Optional[str] = None, transform: str = "auto",
                  printer: Optional[str] = None,
                  engine_factory: Optional[Callable[[], LayerEngine]] = None) -> None:
-        self.config = config
+        # A partial config (tests, the plugin) gets the documented defaults for the rest.
+        self.config = config_mod.merge(config)
         self.bus = EventBus()
         self._ring = _LogRing(self.bus)
         pc, hc, bc = config.get("printer", {}), config.get("host", {}), config.get("buffer", {})
@@ -123,11 +127,14 @@ class Daemon:
 
     # ---- lifecycle -----------------------------------------------------------------------
     async def start(self) -> None:
-        logging.getLogger("sublayer").addHandler(self._ring)
+        root = logging.getLogger("sublayer")
+        root.addHandler(self._ring)
+        if root.getEffectiveLevel() > logging.INFO:
+            root.setLevel(logging.INFO)   # the dashboard's log shows job news, not only warnings
         pc, hc, bc = self.config.get("printer", {}), self.config.get("host", {}), self.config.get("buffer", {})
         if self.mesh_path:
             with open(self.mesh_path, "rb") as f:
-                await self.set_mesh(self.mesh_path, f.read(), self.transform)
+                await self.set_mesh(os.path.basename(self.mesh_path), f.read(), self.transform)
         port = self.port
         if port == "virtual":
             from .simprinter import SimPrinter
@@ -282,7 +289,11 @@ class Daemon:
         summary = {k: v for k, v in info.items() if k not in ("before", "after")}
         self.last_layer = summary
         if info["status"] == "passed":
-            log.warning("layer %d passed through unmodified (%s)", info["index"], info["reason"])
+            # Expected pass-throughs (the first layer, before the mesh is placed) are news, not
+            # trouble; a late layer or an engine error is worth a warning.
+            expected = info["reason"] in ("first layer", "placing the mesh", "no layer height")
+            (log.info if expected else log.warning)("layer %d passed through unmodified (%s)",
+                                                     info["index"], info["reason"])
         self.bus.publish("layer", **summary)
 
     def _cancel(self, why: str) -> int:
@@ -333,6 +344,12 @@ class Daemon:
         log.info("mesh cleared: pass-through")
         return {"mesh": None}
 
+    def _layers_total(self) -> Optional[int]:
+        """The engine's estimate from the placed mesh's height, once it has one."""
+        engine = self.assembler.engine if self.assembler is not None else None
+        status = getattr(engine, "status", None)
+        return status().get("layers_estimate") if callable(status) else None
+
     def layer_detail(self, n: int) -> Optional[dict]:
         return self._details.get(n)
 
@@ -345,7 +362,7 @@ class Daemon:
             "job": {"active": self.job["active"], "paused": self.job["paused"],
                     "aborted": self.job["aborted"], "mesh": self.mesh_name,
                     "transform": self.transform if self.mesh_name else None,
-                    "layer": (self.last_layer or {}).get("index", 0), "layers_total": None,
+                    "layer": (self.last_layer or {}).get("index", 0), "layers_total": self._layers_total(),
                     "lines_received": h.lines_received, "lines_sent": p.counters["sent"],
                     "lines_acked": p.counters["acked"], "buffer_lines": a.buffered,
                     "buffer_layers": a.layers_buffered},
@@ -370,6 +387,15 @@ async def run_daemon(config: dict, mesh_path: Optional[str] = None, transform: s
         log.error("%s", exc)
         await daemon.stop()
         return 2
+    runner = None
+    try:
+        from .api import start_api
+        runner = await start_api(daemon, daemon.config)
+        api = daemon.config["api"]
+        log.info("API and dashboard on http://%s:%s/", api["bind"], api["port"])
+    except OSError as exc:
+        # The printer matters more than the dashboard: keep serving without it.
+        log.error("API not started: %s", exc)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -380,5 +406,7 @@ async def run_daemon(config: dict, mesh_path: Optional[str] = None, transform: s
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.remove_signal_handler(sig)
         log.info("stopping")
+        if runner is not None:
+            await runner.cleanup()
         await daemon.stop()
     return 0
