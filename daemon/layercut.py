@@ -9,65 +9,37 @@ feed rate), which sets the processing deadline of the next layer.
 from __future__ import annotations
 
 import math
-import re
 from typing import Optional
 
-_WORD = re.compile(r"([A-Za-z])\s*([-+]?(?:\d+\.?\d*|\.\d+))")
-Z_EPS = 1e-4   # mm; Z values closer than this are the same layer
+from sublayer.core.gcode import ARC, MOVE, State, parse
+from sublayer.core.layers import starts_layer
 
 
 class MotionTracker:
-    """Position, E mode and feed rate of a G-code stream, one line at a time."""
+    """Position, E mode and feed rate of a G-code stream, one line at a time, by core.gcode's own
+    rules (so the daemon, the simulated printer and the engine agree on every line)."""
 
     def __init__(self) -> None:
-        self.pos = [0.0, 0.0, 0.0]
-        self.e = 0.0
-        self.f = 1800.0           # mm/min until the stream sets one
-        self.absolute = True      # G90/G91
-        self.e_absolute = True    # M82/M83 (G90/G91 set both, as in Marlin)
+        self.state = State(f=1800.0)     # mm/min until the stream sets one
+
+    @property
+    def pos(self) -> list[float]:
+        return [self.state.x, self.state.y, self.state.z]
+
+    @property
+    def e(self) -> float:
+        """Total filament pushed so far (mm), whatever the E mode."""
+        return self.state.e_total
 
     def feed(self, line: str) -> tuple[bool, float]:
         """Apply one command; returns (extruding move, estimated duration in s)."""
-        code = line[:4].upper()
-        if not code or code[0] not in "GM":
+        prog = parse([line], start=self.state)
+        self.state = prog.end
+        if prog.kind[0] not in (MOVE, ARC):
             return False, 0.0
-        head = line.split(None, 1)[0].upper()
-        if head in ("G0", "G1", "G00", "G01"):
-            return self._move(line)
-        if head == "G90":
-            self.absolute = self.e_absolute = True
-        elif head == "G91":
-            self.absolute = self.e_absolute = False
-        elif head == "M82":
-            self.e_absolute = True
-        elif head == "M83":
-            self.e_absolute = False
-        elif head == "G92":
-            for k, v in _WORD.findall(line[3:]):
-                k = k.upper()
-                if k in "XYZ":
-                    self.pos["XYZ".index(k)] = float(v)
-                elif k == "E":
-                    self.e = float(v)
-        elif head == "G28":
-            self.pos = [0.0, 0.0, 0.0]
-        return False, 0.0
-
-    def _move(self, line: str) -> tuple[bool, float]:
-        words = {k.upper(): float(v) for k, v in _WORD.findall(line[2:])}
-        old = list(self.pos)
-        for i, k in enumerate("XYZ"):
-            if k in words:
-                self.pos[i] = words[k] if self.absolute else self.pos[i] + words[k]
-        de = 0.0
-        if "E" in words:
-            de = words["E"] - self.e if self.e_absolute else words["E"]
-            self.e = words["E"] if self.e_absolute else self.e + words["E"]
-        if "F" in words and words["F"] > 0:
-            self.f = words["F"]
-        dist = math.dist(old, self.pos)
-        moved_xy = old[0] != self.pos[0] or old[1] != self.pos[1]
-        return de > 0 and moved_xy, dist / (self.f / 60.0)
+        dist = math.dist(prog.start_xyz[0], prog.xyz[0])
+        feed = prog.f[0] if prog.f[0] > 0 else 1800.0
+        return bool(prog.extruding[0]), dist / (feed / 60.0)
 
 
 class ZLayers:
@@ -90,7 +62,7 @@ class ZLayers:
             z = self.motion.pos[2]
             if self.z is None:
                 self.z = z
-            elif abs(z - self.z) > Z_EPS:
+            elif starts_layer(self.z, z):
                 closed = self.index
                 self.index += 1
                 self.z = z
