@@ -38,8 +38,8 @@ class MotionTracker:
         if prog.kind[0] not in (MOVE, ARC):
             return False, 0.0
         dist = math.dist(prog.start_xyz[0], prog.xyz[0])
-        feed = prog.f[0] if prog.f[0] > 0 else 1800.0
-        return bool(prog.extruding[0]), dist / (feed / 60.0)
+        feed = float(prog.f[0]) if prog.f[0] > 0 else 1800.0
+        return bool(prog.extruding[0]), float(dist) / (feed / 60.0)
 
 
 class ZLayers:
