@@ -116,10 +116,40 @@ def _suffix(path: str) -> str:
     return os.path.splitext(path)[1].lower().lstrip(".")
 
 
+_STL_RECORD = np.dtype([("normal", "<f4", (3,)), ("v", "<f4", (3, 3)), ("attr", "<u2")])
+
+
+def _binary_stl(data: bytes) -> tuple[np.ndarray, np.ndarray] | None:
+    """Vertices (3F,3) and faces of a binary STL, or None when the bytes are not one (ASCII)."""
+    if len(data) < 84:
+        return None
+    count = int(np.frombuffer(data, "<u4", 1, 80)[0])
+    if count == 0 or len(data) != 84 + 50 * count:
+        return None
+    rec = np.frombuffer(data, _STL_RECORD, count, 84)
+    vertices = rec["v"].reshape(-1, 3).astype(np.float64)
+    return vertices, np.arange(3 * count, dtype=np.int64).reshape(-1, 3)
+
+
+def _read_bytes(display: str, path: str, data: bytes | None) -> bytes:
+    if data is None:
+        if not os.path.isfile(path):
+            raise MeshError(f"{display}: no such file")
+        try:
+            with open(path, "rb") as fh:
+                data = fh.read()
+        except OSError as exc:
+            raise MeshError(f"{display}: cannot read: {exc.strerror or exc}") from None
+    if len(data) == 0:
+        raise MeshError(f"{display}: file is empty")
+    return data
+
+
 def _read_scene(display: str, fmt: str, path: str, data: bytes | None):
     """(trimesh scene, raw bytes) from a file or bytes; every failure is a MeshError naming the file."""
     import trimesh  # deferred: importing trimesh costs ~0.3 s, the CLI's --help should not pay it
 
+    data = _read_bytes(display, path, data)
     if data is None:
         if not os.path.isfile(path):
             raise MeshError(f"{display}: no such file")
@@ -244,8 +274,19 @@ def load_mesh(path: str | os.PathLike, data: bytes | None = None) -> tuple[Mesh,
             f"{name}: unknown mesh format {('.' + fmt) if fmt else '(no suffix)'}; "
             f"expected one of {', '.join('.' + f for f in FORMATS)}"
         )
-    scene, raw = _read_scene(name if data is not None else spath, fmt, spath, data)
-    vertices, faces, nodes = _flatten(scene, name)
+    if fmt == "stl":
+        raw = _read_bytes(name if data is not None else spath, spath, data)
+        fast = _binary_stl(raw)
+    else:
+        fast = None
+    if fast is not None:
+        # A binary STL is a flat array of triangles: reading it directly avoids trimesh's import
+        # and its temporaries (the difference between fitting a Pi Zero's memory or not).
+        vertices, faces = fast
+        scene, nodes = None, []
+    else:
+        scene, raw = _read_scene(name if data is not None else spath, fmt, spath, data)
+        vertices, faces, nodes = _flatten(scene, name)
     warnings: list[str] = []
 
     objects: list = []
