@@ -207,6 +207,26 @@ def print_times(program: Program, out_program: Program, config: dict) -> dict:
             "time_ratio": float(t_out / t_in) if t_in > 0 else 1.0}
 
 
+def surface_errors(mesh, program: Program, out_program: Program, config: dict, transform: str,
+                   backend: str) -> dict:
+    """Mean vertical error of the printed top surface before and after, mm (all top-facing
+    samples, and slopes under 15 degrees where the staircase is worst)."""
+    from .evaluate import evaluate_programs
+    t0 = time.perf_counter()
+    ev = evaluate_programs(mesh, [program, out_program], config, transform=transform, backend=backend,
+                           interference=False)
+    out = {"t_evaluate": 0.0}
+    for tag, res in zip(("in", "out"), ev.files):
+        top = (res.bands.get("top") or {}).get("vertical") or {}
+        low = [(res.bands.get(b) or {}).get("vertical") or {} for b in ("0-5", "5-15")]
+        low = [v for v in low if v.get("n") and np.isfinite(v.get("mean", np.nan))]
+        out[f"surface_error_{tag}_mm"] = top.get("mean")
+        n = sum(v["n"] for v in low)
+        out[f"surface_error_lt15_{tag}_mm"] = (sum(v.get("mean", 0) * v.get("n", 0) for v in low) / n) if n else None
+    out["t_evaluate"] = time.perf_counter() - t0
+    return out
+
+
 def read_text(path: str) -> str:
     try:
         with open(path, "rb") as fh:
@@ -240,7 +260,7 @@ def write_atomic(path: str, text: str) -> None:
 def process_file(gcode_path: str, mesh_path: str, out_path: str, config: dict | None = None,
                  transform: str = "auto", progress: Callable[[float], None] | None = None,
                  reorder: bool = True, backend: str = "auto", overrides: dict | None = None,
-                 check: bool = True) -> dict:
+                 check: bool = True, evaluate: bool = False) -> dict:
     """Anti-alias a G-code file against its mesh and write the result atomically.
 
     Raises SublayerError with a one-line message for bad input, including a mesh that does not
@@ -272,6 +292,8 @@ def process_file(gcode_path: str, mesh_path: str, out_path: str, config: dict | 
         stats.update({k: r[k] for k in ("ploughs", "drags", "ploughs_per_10k", "drags_per_10k",
                                         "plough_max", "drag_max")})
         stats["t_check"] = time.perf_counter() - t3
+    if evaluate:
+        stats.update(surface_errors(mesh, program, out_program, cfg, transform, backend))
     stats["t_write_file"] = time.perf_counter() - t2
     stats["t_parse"] = t_parse
     stats["t_mesh"] = t_mesh

@@ -64,6 +64,9 @@ def _scalar_stats(stats: Dict[str, Any]) -> Dict[str, Any]:
     t_in, t_out = out.get("time_in_s"), out.get("time_out_s")
     if isinstance(t_in, (int, float)) and isinstance(t_out, (int, float)) and t_in > 0:
         out["time_change_pct"] = round(100.0 * (t_out - t_in) / t_in, 3)
+    e_in, e_out = out.get("surface_error_in_mm"), out.get("surface_error_out_mm")
+    if isinstance(e_in, (int, float)) and isinstance(e_out, (int, float)) and e_in > 0:
+        out["surface_error_change_pct"] = round(100.0 * (e_out - e_in) / e_in, 3)
     return out
 
 
@@ -108,6 +111,7 @@ def run_job(
                 config=core_config,
                 transform=job.transform,
                 progress=progress,
+                evaluate=True,
             )
         except ValueError as e:  # SublayerError: one line, naming the file on disk
             message = str(e).replace(gcode_disk, job.gcode).replace(mesh_disk, job.mesh)

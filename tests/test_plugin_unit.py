@@ -304,6 +304,10 @@ def test_upload_pair_is_processed_once_beside_the_untouched_original(fresh):
     stats = meta["stats"]
     assert stats["vertices_displaced"] > 0 and stats["layers"] > 0
     assert stats["lines_out"] > 0 and stats["e_out"] > 0
+    # What the user decides on: time and surface error, before and after.
+    assert abs(stats["time_change_pct"]) < 50 and stats["time_out_s"] > 0
+    assert stats["surface_error_out_mm"] < stats["surface_error_in_mm"]
+    assert stats["surface_error_change_pct"] < 0
     assert fresh.meta(source)["output"] == out
     kinds = [m["type"] for m in fresh.messages]
     assert kinds[0] == "queued" and kinds[-1] == "done"
