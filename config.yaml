@@ -28,6 +28,8 @@ order:
   seam_distance: 4.0    # multiples of w: a next path starting this close to the last end is no seam
   reverse_perimeters: false # allow reversing perimeter direction (infill may always be reversed)
   plough_tolerance: 0.02 # mm, the checker counts a plough when the tip is this far below a printed bead; paths are split where either order would exceed it, ordered beyond half of it
+  split_depth: 0.02     # mm, a path is split only where the wrong order would plough deeper than this (at least plough_tolerance); shallower ploughs are lifted
+  min_piece: 2.0        # multiples of w: no path is split into pieces shorter than this (a sliver costs a travel; what it would plough is lifted instead)
 
 evaluate:
   samples: 20000        # count, points sampled on the mesh surface (area-uniform, seeded)

@@ -128,14 +128,17 @@ def _samples(a: np.ndarray, b: np.ndarray, step: float) -> tuple[np.ndarray, np.
 
 
 def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarray, w: float,
-                tau: float, alpha_deg: float, tol: float, chunk: int = 1000, lookback: int = 20000, detail: bool = False) -> dict:
+                tau: float, alpha_deg: float, tol: float, chunk: int = 1000, lookback: int = 20000, detail: bool = False,
+                drags: bool = True) -> dict:
     """Ploughs and drags of moves p0[i] -> p1[i] ((n,3), rows in print order).
 
     Queries are processed in chunks of consecutive samples; each chunk is compared with the
     earlier beads whose top is above the chunk's lowest tip (lower beads can never be ploughed),
     which keeps the whole-file replay to a few vectorised queries. Only the last `lookback`
     extrusion moves before a chunk are looked at: layers go up, so older beads are lower.
-    With detail=True the result also lists every violation as (query row, bead row, depth).
+    drags=False skips the travel samples (travels then only separate strands).
+    With detail=True the result also lists every violation as (query row, bead row, depth), and
+    in `ploughs_t`/`drags_t` where on its move each one's sample is.
     """
     step = w / 2.0
     res = {"ext_samples": 0, "travel_samples": 0, "ploughs": 0, "drags": 0, "plough_max": 0.0,
@@ -153,7 +156,8 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
     prev_seg = np.where(np.concatenate([[False], joined[:-1]]), idx - 1, -1)
     own_window = eps(w, tau, alpha_deg, 0.0)
     cot = 1.0 / math.tan(math.radians(alpha_deg))
-    for name, rows in (("ext", ei), ("travel", np.nonzero(trav)[0])):
+    passes = (("ext", ei), ("travel", np.nonzero(trav)[0])) if drags else (("ext", ei),)
+    for name, rows in passes:
         key = "ploughs" if name == "ext" else "drags"
         if len(rows) == 0:
             continue
@@ -211,6 +215,8 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
                 badp = depth > tol
                 res.setdefault(f"{key}_pairs", []).extend(zip(rows[row_of[c0 + qi[badp]]].tolist(),
                                                        ei[si[badp]].tolist(), depth[badp].tolist()))
+                # Where on its move each violating sample is (0: the move's start, 1: its end).
+                res.setdefault(f"{key}_t", []).extend(tq[c0 + qi[badp]].tolist())
             worst = np.full(len(cq), -np.inf)
             np.maximum.at(worst, qi, depth)
             res[key] += int((worst > tol).sum())

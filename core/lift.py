@@ -13,7 +13,7 @@ import numpy as np
 
 from .antialias import Params, PathSet
 from .gcode import ARC, MOVE, Program
-from .interference import check_moves
+from .interference import check_moves, eps
 
 # The replay is held to the tolerance less this margin (mm), and a lifted vertex ends a little
 # below that again: the file's 3-decimal XYZ never tips a pair over the tolerance.
@@ -68,6 +68,27 @@ def layer_moves(program: Program, items: list, paths: PathSet) -> tuple:
     return p0, p1, ext & moved, ~ext & moved, np.concatenate(vtx)
 
 
+def near_pieces(p0: np.ndarray, p1: np.ndarray, vtx: np.ndarray, r: float) -> np.ndarray:
+    """Rows whose XY box comes within r of the box of a piece (rows with vtx >= 0, a piece
+    being a run of such rows): the only source lines a piece can plough or be ploughed by."""
+    mine = vtx >= 0
+    keep = mine.copy()
+    if not mine.any() or mine.all():
+        return np.ones(len(vtx), bool)
+    run = np.cumsum(np.concatenate([[True], mine[1:] != mine[:-1]]))
+    ids = np.unique(run[mine])
+    lo = np.minimum(p0[:, :2], p1[:, :2])
+    hi = np.maximum(p0[:, :2], p1[:, :2])
+    blo = np.array([lo[run == i].min(axis=0) for i in ids]) - r
+    bhi = np.array([hi[run == i].max(axis=0) for i in ids]) + r
+    other = np.nonzero(~mine)[0]
+    for c0 in range(0, len(other), 2048):
+        o = other[c0:c0 + 2048]
+        hit = ((lo[o, None, :] <= bhi[None]) & (hi[o, None, :] >= blo[None])).all(axis=2).any(axis=1)
+        keep[o[hit]] = True
+    return keep
+
+
 def lift_ploughs(program: Program, items: list, paths: PathSet, params: Params, tol: float,
                  rounds: int = 24) -> dict:
     """Raise, in place, the vertices of `paths` whose segments would plough an earlier bead by
@@ -79,10 +100,18 @@ def lift_ploughs(program: Program, items: list, paths: PathSet, params: Params, 
         return out
     z0 = paths.xyz[:, 2].copy()
     top = paths.z + params.delta_bounds(paths.h)[1]
+    # Beyond this a bead cannot reach a tip (a rise of 2 h at most), plus a margin so the
+    # strand ends made by dropping far lines never matter.
+    reach = eps(params.w, params.tau, params.alpha_deg, 2 * paths.h) + 2 * params.w
     lifted = np.zeros(len(paths.xyz), bool)
     for r in range(rounds):
         p0, p1, ext, trav, vtx = layer_moves(program, items, paths)
-        res = check_moves(p0, p1, ext, trav, params.w, params.tau, params.alpha_deg, tol - _MARGIN, detail=True)
+        # Source lines far from every piece are flat at the layer's Z: they neither plough
+        # nor are ploughed. Dropped, they become strand breaks, beyond reach of any piece.
+        far = ~near_pieces(p0, p1, vtx, reach)
+        ext, trav = ext & ~far, trav | (far & ext)
+        res = check_moves(p0, p1, ext, trav, params.w, params.tau, params.alpha_deg, tol - _MARGIN, detail=True,
+                          drags=False)
         pairs = res.get("ploughs_pairs", [])
         out["lift_rounds"] = r + 1
         if not pairs:

@@ -36,7 +36,8 @@ from .gcode import ARC, MOVE, Program
 from .spatial import PointGrid
 
 DEFAULTS = {"enabled": True, "time_budget": 100, "seam_distance": 4.0,
-            "reverse_perimeters": False, "plough_tolerance": 0.02}
+            "reverse_perimeters": False, "plough_tolerance": 0.02, "min_piece": 2.0,
+            "split_depth": 0.02}
 
 _PERIMETER = ("perimeter", "wall", "overhang", "contour")
 _REVERSIBLE = ("infill", "skin", "fill", "solid", "ironing")
@@ -239,10 +240,56 @@ def split_paths(ps: PathSet, paths: np.ndarray, params: Params, band: float,
     return c[inside]
 
 
+def self_plough(ps: PathSet, paths: np.ndarray, params: Params, band: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per path of ps, how much each of `paths` ploughs itself printed forward and reversed
+    (pairs of its own samples beyond the tolerance); 0 for the others."""
+    fwd, bwd = np.zeros(len(ps)), np.zeros(len(ps))
+    if len(paths) == 0:
+        return fwd, bwd
+    e = interference.eps(params.w, params.tau, params.alpha_deg, ps.h)
+    own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
+    v, g, dz, _, t = interference_pairs(ps, paths, params, e, own, e / 2, sample=params.w / 2)
+    path_of_v = np.repeat(np.arange(len(ps)), np.diff(ps.off))
+    pv = path_of_v[np.floor(v).astype(np.int64)]
+    same = pv == path_of_v[g]
+    pb = g + t
+    # Forward, a sample ploughs an earlier (pb < v), higher (dz > 0) part of its own path;
+    # reversed, the later parts come first.
+    excess = np.maximum(0.0, np.abs(dz) - 2 * band)
+    fwd = np.bincount(pv[same], (excess * (((pb < v) & (dz > 0)) | ((pb > v) & (dz < 0))))[same], len(ps))
+    bwd = np.bincount(pv[same], (excess * (((pb > v) & (dz > 0)) | ((pb < v) & (dz < 0))))[same], len(ps))
+    return fwd, bwd
+
+
+def orient(ps: PathSet, paths: np.ndarray, params: Params, band: float,
+           reverse_perimeters: bool) -> tuple[PathSet, int]:
+    """ps with the reversible `paths` that plough themselves less the other way round reversed
+    (a copy; the same paths and source lines), and how many were."""
+    can = np.array([reversible(ps.role[p] if p < len(ps.role) else "", reverse_perimeters)
+                    for p in paths.tolist()], bool)
+    cand = paths[can]
+    if len(cand) == 0:
+        return ps, 0
+    fwd, bwd = self_plough(ps, cand, params, band)
+    flip = cand[bwd[cand] < fwd[cand] - 1e-9]
+    if len(flip) == 0:
+        return ps, 0
+    xyz, delta, e_, f = ps.xyz.copy(), ps.delta.copy(), ps.e.copy(), ps.f.copy()
+    for p in flip.tolist():
+        a, b = int(ps.off[p]), int(ps.off[p + 1])
+        xyz[a:b], delta[a:b] = ps.xyz[a:b][::-1], ps.delta[a:b][::-1]
+        # The segment ending at vertex k, reversed, ends at its mirror: e and f move by one.
+        e_[a + 1:b] = ps.e[a + 1:b][::-1]
+        f[a + 1:b] = ps.f[a + 1:b][::-1]
+        f[a] = ps.f[b - 1]
+    return PathSet(ps.z, ps.h, ps.line_start, ps.line_stop, ps.off, xyz, delta, e_, f, ps.touched,
+                   ps.role, ps.stats), int(len(flip))
+
+
 # ---- the height-constraint graph ----------------------------------------------------------
 
 def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, rounds: int = 2,
-              fixed: np.ndarray | None = None) -> list:
+              fixed: np.ndarray | None = None, min_len: float = 0.0) -> list:
     """Split until no height order flips (or `rounds` passes): each pass works on the pieces of
     the last as separate polylines, because a cut makes new path ends whose neighbours see them.
     A cut inside a segment adds a vertex there. `fixed` paths (the untouched ones) are
@@ -252,13 +299,14 @@ def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, round
             if ps.off[p + 1] - ps.off[p] >= 2]
     path_of_v = np.repeat(np.arange(len(ps)), np.diff(ps.off))
     fixed_runs = _whole(ps, fixed)
+    arc = _arc(ps)
     for _ in range(rounds):
         cur, pmap = _pieces(ps, runs + fixed_runs)
         orig = path_of_v[np.clip(np.floor(pmap).astype(np.int64), 0, len(path_of_v) - 1)]
         cuts = split_paths(cur, np.arange(len(cur)), params, band, key=orig)
         if len(cuts) == 0:
             break
-        new_runs = cut_runs(runs, pmap, cur.off, cuts)
+        new_runs = cut_runs(runs, pmap, cur.off, cuts, arc, min_len)
         if len(new_runs) == len(runs):
             break
         runs = new_runs
@@ -285,8 +333,11 @@ def _whole(ps: PathSet, paths: np.ndarray | None) -> list:
             if ps.off[p + 1] - ps.off[p] >= 2]
 
 
-def cut_runs(runs: list, pmap: np.ndarray, off: np.ndarray, cuts: np.ndarray) -> list:
-    """Runs cut at positions given in piece vertex units (fractional indices into pmap)."""
+def cut_runs(runs: list, pmap: np.ndarray, off: np.ndarray, cuts: np.ndarray,
+             arc: np.ndarray | None = None, min_len: float = 0.0) -> list:
+    """Runs cut at positions given in piece vertex units (fractional indices into pmap). With
+    `arc` (arc length of every vertex of the runs' PathSet along its path), no piece is made
+    shorter than min_len: a sliver costs a travel and saves a plough the lift fixes in place."""
     if len(cuts) == 0:
         return runs
     k0 = np.floor(cuts).astype(np.int64)
@@ -298,9 +349,37 @@ def cut_runs(runs: list, pmap: np.ndarray, off: np.ndarray, cuts: np.ndarray) ->
         cs = cs[(cs > a + 1e-3) & (cs < b - 1e-3)]
         if len(cs) > 1:
             cs = cs[np.concatenate([[True], np.diff(cs) > 1e-3])]
+        if arc is not None and min_len > 0 and len(cs):
+            cs = _spaced(cs, a, b, arc, min_len)
         edges = [a] + cs.tolist() + [b]
         out.extend((p, edges[i], edges[i + 1]) for i in range(len(edges) - 1))
     return out
+
+
+def _spaced(cs: np.ndarray, a: float, b: float, arc: np.ndarray, min_len: float) -> np.ndarray:
+    """The cuts cs (sorted, inside (a, b)) kept greedily so that every piece is at least
+    min_len long; of a cluster of cuts closer than that, one in its middle stays."""
+    def at(x):
+        x = np.asarray(x, float)
+        k = np.floor(x).astype(np.int64)
+        k1 = np.minimum(k + 1, len(arc) - 1)
+        return arc[k] + (arc[k1] - arc[k]) * (x - k)
+    la, lb = float(at(a)), float(at(b))
+    ls = at(cs)
+    keep: list[float] = []
+    last = la
+    i = 0
+    while i < len(cs):
+        # The cluster of cuts within min_len of its first one stands for one cut.
+        j = i
+        while j + 1 < len(cs) and ls[j + 1] - ls[i] < min_len:
+            j += 1
+        m = (i + j) // 2
+        if ls[m] - last >= min_len and lb - ls[m] >= min_len:
+            keep.append(float(cs[m]))
+            last = float(ls[m])
+        i = j + 1
+    return np.asarray(keep, float)
 
 
 def sccs(n: int, src: np.ndarray, dst: np.ndarray) -> list[list[int]]:
@@ -825,6 +904,9 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
     first_v = ps.xyz[ps.off[:-1], :2]
     last_v = ps.xyz[np.maximum(ps.off[1:] - 1, 0), :2]
     theta_first = contour_theta(ps, first_v, params.w)
+    # A path that ploughs itself only one way round (a zigzag going downhill) is turned round
+    # before any splitting: one reversal instead of a cut per line.
+    ps, stats["reversed"] = orient(ps, touched, params, band, bool(cfg["reverse_perimeters"]))
     items: list = []
     blocks = _blocks(program, a, b)
     paths_in = [np.nonzero((ps.line_start >= s) & (ps.line_start < t))[0] for s, t in blocks]
@@ -862,7 +944,8 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         # touched and untouched neighbours); order by anything beyond half of it.
         un = pin[~ps.touched[pin]]
         near = _near_paths(ps, tin, un, interference.eps(params.w, params.tau, params.alpha_deg, ps.h) + params.w)
-        runs = split_all(ps, tin, params, 2 * band, fixed=near)
+        runs = split_all(ps, tin, params, max(2 * band, float(cfg["split_depth"])), fixed=near,
+                         min_len=float(cfg["min_piece"]) * params.w)
         fixed_runs = _whole(ps, near)
         nT = len(runs)
         allp, pmap = _pieces(ps, runs + fixed_runs)
@@ -887,6 +970,10 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         gap_cost = np.column_stack([1 + theta[:len(first)] / (2 * math.pi), 1 + theta[len(first):] / (2 * math.pi)])
         can_rev = np.array([reversible(ps.role[p] if p < len(ps.role) else "", bool(cfg["reverse_perimeters"]))
                             for p in sp.parent.tolist()], bool)
+        # The search may turn a piece round only where that does not make it plough itself.
+        if can_rev.any():
+            f_sp, b_sp = self_plough(pieces, np.nonzero(can_rev)[0], params, band)
+            can_rev &= b_sp <= f_sp + 1e-9
         made0 = np.vstack([first_v[un], last_v[un]]) if len(un) else np.zeros((0, 2))
         # The early group starts where the block's first extrusion would.
         fe = s + int(ext[0]) if len(ext) else s

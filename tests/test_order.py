@@ -194,7 +194,7 @@ def test_a_cycle_is_detected_broken_and_nothing_lost():
     assert released >= 1 and not order.sccs(len(pieces), s2, d2)
 
 
-def test_a_downhill_zigzag_is_split_and_printed_uphill():
+def test_a_downhill_zigzag_is_turned_round_and_printed_uphill():
     # Rectilinear lines along X, 0.8 mm apart, stepping down in Y while the surface falls in Y:
     # in the slicer's order every line ploughs the one before.
     lines = []
@@ -210,7 +210,10 @@ def test_a_downhill_zigzag_is_split_and_printed_uphill():
     p = Params()
     assert check_program(out_in_place, p, 0.02)["ploughs"] > 50
     assert check_program(out, p, 0.02)["ploughs"] == 0
-    assert stats["subpaths"] >= 8
+    # One reversal, no cut, nothing lifted: the zigzag prints whole from its low end.
+    assert stats["reversed"] == 1 and stats["subpaths"] == 1 and stats["lifted"] == 0
+    ext = out.extruding
+    assert out.xyz[ext][0, 1] < out.xyz[ext][-1, 1]
 
 
 # ---- the search ----------------------------------------------------------------------------
