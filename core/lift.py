@@ -68,19 +68,20 @@ def layer_moves(program: Program, items: list, paths: PathSet) -> tuple:
     return p0, p1, ext & moved, ~ext & moved, np.concatenate(vtx)
 
 
-def near_pieces(p0: np.ndarray, p1: np.ndarray, vtx: np.ndarray, r: float) -> np.ndarray:
-    """Rows whose XY box comes within r of the box of a piece (rows with vtx >= 0, a piece
-    being a run of such rows): the only source lines a piece can plough or be ploughed by."""
-    mine = vtx >= 0
+def near_rows(p0: np.ndarray, p1: np.ndarray, mine: np.ndarray, r: float) -> np.ndarray:
+    """Rows whose XY box comes within r of the box of a run of `mine` rows (the pieces: the
+    only lines a piece can plough or be ploughed by; or the rows just lifted)."""
     keep = mine.copy()
     if not mine.any() or mine.all():
         return np.ones(len(vtx), bool)
-    run = np.cumsum(np.concatenate([[True], mine[1:] != mine[:-1]]))
-    ids = np.unique(run[mine])
     lo = np.minimum(p0[:, :2], p1[:, :2])
     hi = np.maximum(p0[:, :2], p1[:, :2])
-    blo = np.array([lo[run == i].min(axis=0) for i in ids]) - r
-    bhi = np.array([hi[run == i].max(axis=0) for i in ids]) + r
+    starts = np.nonzero(mine & np.concatenate([[True], ~mine[:-1]]))[0]
+    m_idx = np.nonzero(mine)[0]
+    # Runs of mine rows are contiguous: one reduceat over them gives every run's box.
+    first = np.searchsorted(m_idx, starts)
+    blo = np.minimum.reduceat(lo[m_idx], first, axis=0) - r
+    bhi = np.maximum.reduceat(hi[m_idx], first, axis=0) + r
     other = np.nonzero(~mine)[0]
     for c0 in range(0, len(other), 2048):
         o = other[c0:c0 + 2048]
@@ -104,11 +105,15 @@ def lift_ploughs(program: Program, items: list, paths: PathSet, params: Params, 
     # strand ends made by dropping far lines never matter.
     reach = eps(params.w, params.tau, params.alpha_deg, 2 * paths.h) + 2 * params.w
     lifted = np.zeros(len(paths.xyz), bool)
+    changed = None
     for r in range(rounds):
         p0, p1, ext, trav, vtx = layer_moves(program, items, paths)
         # Source lines far from every piece are flat at the layer's Z: they neither plough
         # nor are ploughed. Dropped, they become strand breaks, beyond reach of any piece.
-        far = ~near_pieces(p0, p1, vtx, reach)
+        # After the first round only what was just lifted can plough or be ploughed anew.
+        mine = vtx >= 0 if changed is None else (vtx >= 0) & (changed[np.maximum(vtx, 0)] |
+                                                               changed[np.maximum(vtx - 1, 0)])
+        far = ~near_rows(p0, p1, mine, reach)
         ext, trav = ext & ~far, trav | (far & ext)
         res = check_moves(p0, p1, ext, trav, params.w, params.tau, params.alpha_deg, tol - _MARGIN, detail=True,
                           drags=False)
@@ -135,7 +140,8 @@ def lift_ploughs(program: Program, items: list, paths: PathSet, params: Params, 
             break
         paths.xyz[:, 2] += up
         paths.delta += up
-        lifted |= up > 0
+        changed = up > 1e-9
+        lifted |= changed
     out["lifted"] = int(lifted.sum())
     out["lift_max"] = float((paths.xyz[:, 2] - z0).max())
     return out
