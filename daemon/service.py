@@ -99,6 +99,9 @@ def _load_and_prepare(name: str, data: bytes, transform: str):
     return mesh, warnings
 
 
+PAUSE_SLACK = 32   # host lines accepted beyond the buffer bound while paused
+
+
 class Daemon:
     def __init__(self, config: dict, mesh_path: Optional[str] = None, transform: str = "auto",
                  printer: Optional[str] = None,
@@ -118,6 +121,7 @@ class Daemon:
         self._fixed_factory = engine_factory   # tests: an engine without a mesh
         self._mesh_factory: Optional[Callable[[], LayerEngine]] = None
         self.job = {"active": False, "paused": False, "aborted": False}
+        self._pause_extra = 0
         self.last_layer: Optional[dict] = None
         self._details: OrderedDict[int, dict] = OrderedDict()
         self._rate = (time.monotonic(), 0, 0.0)
@@ -203,7 +207,19 @@ class Daemon:
             self._cancel(f"cancel marker {command!r}")
         if code in MOTION and not self.job["active"]:
             self.job["active"] = True
-        return self.assembler.accept(command)
+        if self.assembler.accept(command):
+            return True
+        return self._pause_slack(1) > 0
+
+    def _pause_slack(self, wanted: int) -> int:
+        """While paused, a host finishing its pause (its in-flight line, M400, M114, a pause
+        script) gets oks beyond the buffer bound, up to PAUSE_SLACK lines: otherwise it would wait
+        for the printer that the pause holds, and never reach Paused."""
+        if not self.job["paused"]:
+            return 0
+        give = max(0, min(wanted, PAUSE_SLACK - self._pause_extra))
+        self._pause_extra += give
+        return give
 
     def host_immediate(self, command: str) -> None:
         code = lineproto.command_code(command)
@@ -278,6 +294,8 @@ class Daemon:
         # waiting for an ok after the buffer drained
         if self.host.owed_oks:
             room = self.assembler.room()
+            if room <= 0:
+                room = self._pause_slack(self.host.owed_oks)
             if room > 0:
                 self.host.release_oks(room)
 
@@ -311,7 +329,9 @@ class Daemon:
             return {"action": action, "dropped": self._cancel("API")}
         if action == "pause":
             self.printer.paused = self.job["paused"] = True
+            self._pause_extra = 0
             log.info("job paused: %d line(s) held", self.assembler.buffered)
+            self._release()   # the pausing host's in-flight line gets its ok, so the host reaches Paused
         elif action == "resume":
             self.printer.paused = self.job["paused"] = False
             log.info("job resumed")

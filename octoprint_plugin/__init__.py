@@ -9,9 +9,11 @@ Events handled:
 - FileAdded: a G-code with a mesh (or a mesh with waiting G-codes) is queued for processing;
 - FileRemoved: forget a G-code waiting for its mesh;
 - PrintStarted: send the job's mesh to the daemon (or clear it, for already processed files);
-- PrintCancelling / PrintPaused / PrintResumed: tell the daemon (cancel / pause / resume);
-  the pause is sent once OctoPrint is Paused (see _wait_paused), the cancel as soon as
-  OctoPrint starts cancelling, before its cancel script, so the script is not dropped.
+- PrintCancelling / PrintPaused / PrintResumed: tell the daemon (cancel / pause / resume) at
+  once: PrintPaused fires when OctoPrint starts pausing, so the daemon holds the printer within
+  one buffered move (and gives the pausing host's last lines their oks so it reaches Paused);
+  the cancel goes as OctoPrint starts cancelling, before its cancel script, so the script is
+  not dropped.
 """
 from __future__ import annotations
 
@@ -358,8 +360,6 @@ class SublayerPlugin(
             return
 
         def post() -> None:
-            if action == "pause" and not self._wait_paused():
-                return
             try:
                 self._daemon().job(action)
             except DaemonError as e:
@@ -367,23 +367,6 @@ class SublayerPlugin(
                 self._send({"type": "error", "message": f"daemon {action}: {e}"})
 
         self._sender.submit(None, post)
-
-    def _wait_paused(self, timeout: float = 60.0) -> bool:
-        """Wait until OctoPrint has finished pausing; False if it resumed or stopped instead.
-
-        PrintPaused fires when OctoPrint starts pausing, with a line still in flight whose ok
-        it needs before it is Paused. Holding the daemon's buffer before that ok could leave
-        the daemon without room to accept the line and OctoPrint stuck in "Pausing".
-        """
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self._printer.is_paused():
-                return True
-            if not self._printer.is_pausing():
-                return False
-            time.sleep(0.02)
-        self._logger.warning("OctoPrint still pausing after %.0f s; daemon not paused", timeout)
-        return False
 
     def _refresh_daemon_status(self) -> None:
         try:
