@@ -29,6 +29,7 @@ order:
   reverse_perimeters: false # allow reversing perimeter direction (infill may always be reversed)
   plough_tolerance: 0.02 # mm, the checker counts a plough when the tip is this far below a printed bead; paths are split where either order would exceed it, ordered beyond half of it
   split_depth: 0.02     # mm, a path is split only where the wrong order would plough deeper than this (at least plough_tolerance); shallower ploughs are lifted
+  max_expansions: 600   # count per layer, the seam search's budget (deterministic: the same input gives the same order offline and live); time_budget x 3 stays a safety net
   min_piece: 2.0        # multiples of w: no path is split into pieces shorter than this (a sliver costs a travel; what it would plough is lifted instead)
 
 evaluate:

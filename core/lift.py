@@ -73,7 +73,7 @@ def near_rows(p0: np.ndarray, p1: np.ndarray, mine: np.ndarray, r: float) -> np.
     only lines a piece can plough or be ploughed by; or the rows just lifted)."""
     keep = mine.copy()
     if not mine.any() or mine.all():
-        return np.ones(len(vtx), bool)
+        return keep
     lo = np.minimum(p0[:, :2], p1[:, :2])
     hi = np.maximum(p0[:, :2], p1[:, :2])
     starts = np.nonzero(mine & np.concatenate([[True], ~mine[:-1]]))[0]

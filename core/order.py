@@ -37,7 +37,7 @@ from .spatial import PointGrid
 
 DEFAULTS = {"enabled": True, "time_budget": 100, "seam_distance": 4.0,
             "reverse_perimeters": False, "plough_tolerance": 0.02, "min_piece": 2.0,
-            "split_depth": 0.02}
+            "split_depth": 0.02, "max_expansions": 600}
 
 _PERIMETER = ("perimeter", "wall", "overhang", "contour")
 _REVERSIBLE = ("infill", "skin", "fill", "solid", "ironing")
@@ -895,7 +895,7 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
     D = float(cfg["seam_distance"]) * params.w
     band = float(cfg["plough_tolerance"]) / 2.0
     budget = float(cfg["time_budget"]) / 1000.0
-    deadline_share = budget
+    deadline_share = 3 * budget      # safety net only: the expansion count decides
     touched = np.nonzero(ps.touched)[0]
     stats = {"subpaths": 0, "cycles_broken": 0, "seams_before": 0, "seams_after": 0,
              "seams_greedy": 0, "edges": 0, "expansions": 0}
@@ -978,8 +978,10 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         # The early group starts where the block's first extrusion would.
         fe = s + int(ext[0]) if len(ext) else s
         early_here = program.start_xyz[fe, :2]
-        # The search gets what the budget has left after splitting (anytime: greedy at worst).
+        # The search is bounded by a count of expansions, so the same input gives the same
+        # order offline and live; the clock (what the budget has left) is only a safety net.
         share = max(0.0, deadline_share - (clock() - t_start)) / max(1, n_blocks_with)
+        n_exp = int(cfg["max_expansions"]) // max(1, n_blocks_with)
         groups = []
         for members, start_pt, made in ((np.nonzero(early)[0], early_here, np.zeros((0, 2))),
                                         (np.nonzero(~early)[0], here, made0)):
@@ -991,7 +993,8 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
             m = (local[src_e] >= 0) & (local[dst_e] >= 0)
             r = search(first[members], last[members], can_rev[members], gap_cost[members],
                        local[src_e[m]], local[dst_e[m]], start_pt, made, D,
-                       share * len(members) / len(pieces), clock=clock)
+                       share * len(members) / len(pieces), clock=clock,
+                       max_expansions=max(1, n_exp * len(members) // len(pieces)))
             glob = lambda order: [(int(members[j]), rv) for j, rv in order]
             groups.append(SearchResult(glob(r.order), r.cost, r.greedy_cost, glob(r.greedy_order),
                                        r.expansions, r.complete))

@@ -324,3 +324,19 @@ def test_the_lift_raises_a_piece_that_would_plough_and_nothing_else():
     assert np.array_equal(paths.xyz[paths.path(0), 2], z_first)
     second = paths.xyz[paths.path(1), 2]
     assert second.min() >= z_first.max() - 0.02 - 1e-9 and second.max() <= z_first.max()
+
+
+def test_the_order_does_not_depend_on_the_clock(processed):
+    # The search is bounded by expansions: a frozen clock and the real one give the same plan
+    # (the live daemon and `sublayer process` must write the same lines).
+    program, params, _, engine = processed["roof"]
+    lay = layers_mod.split(program)
+    k = len(lay) - 3
+    a, b = int(lay.start[k]), int(lay.stop[k])
+    ps = antialias.displace(program, a, b, float(lay.z[k]), float(lay.h[k]), engine.caster, params, None)
+    assert ps.touched.any()
+    plans = [order.order_layer(program, a, b, ps, params, engine.order, clock=c)
+             for c in (lambda: 0.0, __import__("time").perf_counter)]
+    (p1, s1), (p2, s2) = plans
+    assert p1.items == p2.items and s1["expansions"] == s2["expansions"] > 0
+    assert np.array_equal(p1.paths.xyz, p2.paths.xyz)
