@@ -53,6 +53,9 @@ def closest_pairs(q: np.ndarray, sa: np.ndarray, sb: np.ndarray, radius: float,
     none = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
     if len(q) == 0 or len(sa) == 0:
         return none
+    # Sampling a segment every `radius` is enough (its nearest point is within half a step of
+    # a sample) and far cheaper than the callers' finer step: fewer duplicate candidates.
+    step = max(step, radius)
     pts, seg = sample_segments(sa, sb, step)
     r_grid = radius + step / 2.0
     grid = PointGrid(pts, seg, r_grid)
@@ -128,7 +131,7 @@ def _samples(a: np.ndarray, b: np.ndarray, step: float) -> tuple[np.ndarray, np.
 
 
 def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarray, w: float,
-                tau: float, alpha_deg: float, tol: float, chunk: int = 1000, lookback: int = 20000, detail: bool = False,
+                tau: float, alpha_deg: float, tol: float, chunk: int = 256, lookback: int = 20000, detail: bool = False,
                 drags: bool = True) -> dict:
     """Ploughs and drags of moves p0[i] -> p1[i] ((n,3), rows in print order).
 
@@ -164,15 +167,33 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
         q, row_of, tq = _samples(p0[rows], p1[rows], step)
         res[f"{name}_samples"] = int(len(q))
         line_of = rows[row_of]
-        for c0 in range(0, len(q), chunk):
-            cq = q[c0:c0 + chunk]
-            cl = line_of[c0:c0 + chunk]
-            zmin = cq[:, 2].min()
-            hi = int(np.searchsorted(ei, cl.max()))
-            lo = max(0, int(np.searchsorted(ei, cl.min())) - lookback)
-            cand = lo + np.nonzero(btop[lo:hi] > zmin + tol)[0]
+        for c_start in range(0, len(q), chunk):
+            c0, c1 = c_start, min(len(q), c_start + chunk)
+            hi = int(np.searchsorted(ei, line_of[c1 - 1]))
+            lo = max(0, int(np.searchsorted(ei, line_of[c0])) - lookback)
+            while True:
+                # Queries printed before every candidate bead cannot plough one: drop them
+                # (a chunk across a layer change), and the beads their low tips let in.
+                zmin = q[c0:c1, 2].min()
+                cand = lo + np.nonzero(btop[lo:hi] > zmin + tol)[0]
+                if len(cand) == 0:
+                    break
+                skip = int(np.searchsorted(line_of[c0:c1], ei[cand[0]], "right"))
+                if skip == 0:
+                    break
+                c0 += skip
+                if c0 >= c1:
+                    cand = cand[:0]
+                    break
             if len(cand) == 0:
                 continue
+            # A candidate's neighbours along its strand, however low, let local_nearest see
+            # where the strand's nearest point really is (else the count depends on chunking).
+            nb = np.concatenate([prev_seg[cand], next_seg[cand]])
+            nb = nb[(nb >= 0) & (nb < hi)]
+            cand = np.union1d(cand, nb)
+            cq = q[c0:c1]
+            cl = line_of[c0:c1]
             rise = min(float(btop[cand].max() - zmin), 2.0)
             reach = (tau + w) / 2.0 + rise * cot + 1e-6
             qi, ci, d, ts = closest_pairs(cq[:, :2], p0[ei[cand], :2], p1[ei[cand], :2], reach, step)

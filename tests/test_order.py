@@ -340,3 +340,16 @@ def test_the_order_does_not_depend_on_the_clock(processed):
     (p1, s1), (p2, s2) = plans
     assert p1.items == p2.items and s1["expansions"] == s2["expansions"] > 0
     assert np.array_equal(p1.paths.xyz, p2.paths.xyz)
+
+
+@pytest.mark.parametrize("name", ["wedge10", "roof"])
+def test_the_checker_does_not_depend_on_its_chunking(processed, name):
+    # The replay is chunked for speed; a strand's neighbours are always seen, so the counts
+    # (and the lift built on them) are the same however the samples are cut up.
+    from sublayer.core.interference import _moves, check_moves
+    _, params, res, _ = processed[name]
+    for out in (res[False][0], res[True][0]):
+        p0, p1, ext, trav = _moves(out)
+        got = [check_moves(p0, p1, ext, trav, params.w, params.tau, params.alpha_deg, 0.02, chunk=c)
+               for c in (37, 256, 1000)]
+        assert len({(g["ploughs"], g["drags"]) for g in got}) == 1
