@@ -132,14 +132,16 @@ def _samples(a: np.ndarray, b: np.ndarray, step: float) -> tuple[np.ndarray, np.
 
 def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarray, w: float,
                 tau: float, alpha_deg: float, tol: float, chunk: int = 256, lookback: int = 20000, detail: bool = False,
-                drags: bool = True) -> dict:
+                drags: bool = True, linear: list | None = None) -> dict:
     """Ploughs and drags of moves p0[i] -> p1[i] ((n,3), rows in print order).
 
     Queries are processed in chunks of consecutive samples; each chunk is compared with the
     earlier beads whose top is above the chunk's lowest tip (lower beads can never be ploughed),
     which keeps the whole-file replay to a few vectorised queries. Only the last `lookback`
     extrusion moves before a chunk are looked at: layers go up, so older beads are lower.
-    drags=False skips the travel samples (travels then only separate strands).
+    drags=False skips the travel samples (travels then only separate strands). A `linear`
+    list receives, per chunk, every extrusion pair compared: (query row, bead row, bead
+    parameter, query parameter, distance).
     With detail=True the result also lists every violation as (query row, bead row, depth), and
     in `ploughs_t`/`drags_t` where on its move each one's sample is.
     """
@@ -209,6 +211,7 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
             qi, si, d, ts = qi[keep], si[keep], d[keep], ts[keep]
             zb = p0[ei[si], 2] + (p1[ei[si], 2] - p0[ei[si], 2]) * ts
             zt = cq[qi, 2].copy()
+            uq = tq[c0 + qi].copy()             # where on the query's move its tip is
             # A bead's end seen obliquely: measure where the end is nearest to this move (the
             # move's own slope is not a plough), at the one sample nearest that foot.
             end = ((ts <= 1e-9) & (prev_seg[si] < 0)) | ((ts >= 1 - 1e-9) & (next_seg[si] < 0))
@@ -228,10 +231,16 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
                     mine &= ~((u >= 1 - 1e-9) & (next_seg[qr] >= 0)) & ~((u <= 1e-9) & (prev_seg[qr] >= 0))
                 d[qe] = np.linalg.norm(a[:, :2] + ab * u[:, None] - qpt, axis=1)
                 zt[qe] = a[:, 2] + (b[:, 2] - a[:, 2]) * u
+                uq[qe] = u
                 drop = np.zeros(len(qi), bool)
                 drop[qe[~mine]] = True
                 qi, si, d, zb, zt = qi[~drop], si[~drop], d[~drop], zb[~drop], zt[~drop]
+                ts, uq = ts[~drop], uq[~drop]
             depth = zb - (zt + surface_height(d, w, tau, alpha_deg))
+            if linear is not None and name == "ext":
+                # Every pair as it depends on heights: depth = zb(ts) - zt(uq) - surface(d),
+                # both linear in the two ends' Z (for a lift that iterates without replaying).
+                linear.append((rows[row_of[c0 + qi]], ei[si], ts, uq, d))
             if detail:
                 badp = depth > tol
                 res.setdefault(f"{key}_pairs", []).extend(zip(rows[row_of[c0 + qi[badp]]].tolist(),

@@ -13,7 +13,7 @@ import numpy as np
 
 from .antialias import Params, PathSet
 from .gcode import ARC, MOVE, Program
-from .interference import check_moves, eps
+from .interference import check_moves, eps, surface_height
 
 # The replay is held to the tolerance less this margin (mm), and a lifted vertex ends a little
 # below that again: the file's 3-decimal XYZ never tips a pair over the tolerance.
@@ -76,18 +76,63 @@ def near_rows(p0: np.ndarray, p1: np.ndarray, mine: np.ndarray, r: float) -> np.
         return keep
     lo = np.minimum(p0[:, :2], p1[:, :2])
     hi = np.maximum(p0[:, :2], p1[:, :2])
-    starts = np.nonzero(mine & np.concatenate([[True], ~mine[:-1]]))[0]
     m_idx = np.nonzero(mine)[0]
+    # One box per row while they are few (a long run's box can cover the layer), else one per
+    # run of consecutive rows.
+    starts = m_idx if len(m_idx) <= 1024 else np.nonzero(mine & np.concatenate([[True], ~mine[:-1]]))[0]
     # Runs of mine rows are contiguous: one reduceat over them gives every run's box.
     first = np.searchsorted(m_idx, starts)
     blo = np.minimum.reduceat(lo[m_idx], first, axis=0) - r
     bhi = np.maximum.reduceat(hi[m_idx], first, axis=0) + r
     other = np.nonzero(~mine)[0]
-    for c0 in range(0, len(other), 2048):
-        o = other[c0:c0 + 2048]
+    step = max(1, 2 ** 21 // max(1, len(blo)))
+    for c0 in range(0, len(other), step):
+        o = other[c0:c0 + step]
         hit = ((lo[o, None, :] <= bhi[None]) & (hi[o, None, :] >= blo[None])).all(axis=2).any(axis=1)
         keep[o[hit]] = True
     return keep
+
+
+def _settle(program: Program, items: list, paths: PathSet, params: Params, tol: float, top: float,
+            reach: float, lifted: np.ndarray, iterations: int = 400) -> None:
+    """The cascade of lifts in one replay: every pair the checker compares is kept with how
+    its depth depends on the heights (linear in the Z of its two segments' ends), and the lift
+    iterates on those alone until nothing ploughs. A lifted bead makes its later neighbours
+    plough in turn, so a replay per step would take one per line of a zigzag."""
+    p0, p1, ext, trav, vtx = layer_moves(program, items, paths)
+    far = ~near_rows(p0, p1, vtx >= 0, reach)
+    lin: list = []
+    check_moves(p0, p1, ext & ~far, trav | (far & ext), params.w, params.tau, params.alpha_deg, -1.0,
+                drags=False, linear=lin)
+    if not lin:
+        return
+    qr, br, ts, uq, d = (np.concatenate(x) for x in zip(*lin))
+    vq, vb = vtx[qr], vtx[br]
+    fix = vq >= 0
+    qr, br, ts, uq, d, vq, vb = qr[fix], br[fix], ts[fix], uq[fix], d[fix], vq[fix], vb[fix]
+    if len(qr) == 0:
+        return
+    surf = surface_height(d, params.w, params.tau, params.alpha_deg)
+    src = vb < 0
+    zb_src = p0[br, 2] + (p1[br, 2] - p0[br, 2]) * ts
+    vb0, vb1 = np.maximum(vb - 1, 0), np.maximum(vb, 0)
+    z = paths.xyz[:, 2]
+    for _ in range(iterations):
+        zb = np.where(src, zb_src, z[vb0] + (z[vb1] - z[vb0]) * ts)
+        depth = zb - (z[vq - 1] + (z[vq] - z[vq - 1]) * uq) - surf
+        bad = depth > tol - _MARGIN
+        if not bad.any():
+            break
+        need = depth[bad] - tol + 2 * _MARGIN
+        up = np.zeros(len(z))
+        np.maximum.at(up, vq[bad], need)
+        np.maximum.at(up, vq[bad] - 1, need)
+        up = np.minimum(up, np.maximum(0.0, top - z))
+        if not (up > 1e-9).any():
+            break
+        z += up
+        paths.delta += up
+        lifted |= up > 1e-9
 
 
 def lift_ploughs(program: Program, items: list, paths: PathSet, params: Params, tol: float,
@@ -105,6 +150,7 @@ def lift_ploughs(program: Program, items: list, paths: PathSet, params: Params, 
     # strand ends made by dropping far lines never matter.
     reach = eps(params.w, params.tau, params.alpha_deg, 2 * paths.h) + 2 * params.w
     lifted = np.zeros(len(paths.xyz), bool)
+    _settle(program, items, paths, params, tol, top, reach, lifted)
     changed = None
     for r in range(rounds):
         p0, p1, ext, trav, vtx = layer_moves(program, items, paths)
