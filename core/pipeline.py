@@ -19,6 +19,7 @@ from .antialias import Params, PathSet
 from .config import defaults
 from .errors import SublayerError
 from .gcode import Program, join, parse
+from .retraction import RetractionLearner
 from .spatial import PointGrid
 
 try:  # ordering lands in its own module; without it paths print in place
@@ -154,8 +155,11 @@ def process_program(program: Program, engine: Engine | None, reorder: bool = Tru
     below = None
     per_layer = []
     e_change = 0.0
+    learner = RetractionLearner()
     for k in range(len(lay)):
         a, b = int(lay.start[k]), int(lay.stop[k])
+        learner.feed(program.lines[a:b])
+        program.hints["retraction"] = learner.value() if k > 0 else None
         if k == 0 or not np.isfinite(lay.h[k]) or program.unsafe[a:b].any():
             out.extend(program.lines[a:b])
             below = None

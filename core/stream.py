@@ -27,10 +27,12 @@ from .errors import SublayerError
 from .gcode import Program, State, parse
 from .layers import starts_layer
 from .pipeline import OBJECT_EXCLUDE, Engine, params_for
+from .retraction import RetractionLearner
 
 log = logging.getLogger("sublayer.stream")
 
 REGISTER_LAYERS = 3      # object layers looked at to find the mesh's XY offset
+RETRACTIONS_TO_LEARN = 20 # retractions seen before the file's retraction settings are fixed
 
 
 class ShiftedCaster:
@@ -105,6 +107,7 @@ class StreamEngine:
         self.placement_error: str | None = None
         self._samples: list[tuple[float, np.ndarray, np.ndarray]] = []   # (z, xy min, xy max)
         self.stats_total = {"processed": 0, "passed": 0}
+        self.retraction = RetractionLearner()
         if self.mode in ("none", "explicit", "3mf"):
             off = np.zeros(3) if self.offset is None else np.asarray(self.offset, float)
             if self.mode == "none" or self.mode == "3mf":
@@ -148,6 +151,7 @@ class StreamEngine:
     def process(self, k: int) -> tuple[list[str], dict]:
         layer = self.done.pop(k)
         prog = parse(layer.lines, start=layer.start)
+        self.retraction.feed(layer.lines)
         if self.engine is None and self.mode == "auto" and self.placement_error is None:
             self._register(prog, k, layer)
         reason = self._skip_reason(k, layer, prog)
@@ -155,6 +159,7 @@ class StreamEngine:
             self._sync()
             self.stats_total["passed"] += 1
             return list(layer.lines), {"layer": k, "z": layer.z, "passed": reason}
+        prog.hints["retraction"] = self.retraction.value()
         res, self.printer, self.below = self.engine.layer(prog, 0, len(prog), float(layer.z), float(layer.h),
                                                           self.printer, self.below)
         self.stats_total["processed"] += 1
@@ -163,8 +168,11 @@ class StreamEngine:
 
     def passthrough(self, k: int) -> None:
         layer = self.done.pop(k, None)
-        if layer is not None and self.engine is None and self.mode == "auto" and self.placement_error is None:
-            self._register(parse(layer.lines, start=layer.start), k, layer)
+        if layer is not None:
+            prog = parse(layer.lines, start=layer.start)
+            self.retraction.feed(layer.lines)
+            if self.engine is None and self.mode == "auto" and self.placement_error is None:
+                self._register(prog, k, layer)
         self._sync()
 
     def _sync(self) -> None:

@@ -29,18 +29,14 @@ class Retraction:
     firmware: bool = False     # G10/G11
 
 
-_CACHE: dict[int, tuple[int, Retraction]] = {}
 
 
 def infer(program: Program) -> Retraction:
-    """Retraction as the file does it (cached per program)."""
-    hit = _CACHE.get(id(program))
-    if hit is not None and hit[0] == len(program):
-        return hit[1]
-    r = _infer(program)
-    if len(_CACHE) > 8:
-        _CACHE.clear()
-    _CACHE[id(program)] = (len(program), r)
+    """Retraction as the file does it, kept with the program: a live stream sets
+    hints["retraction"] from the job so far, since one layer alone may not retract at all."""
+    r = program.hints.get("retraction")
+    if r is None:
+        r = program.hints["retraction"] = _infer(program)
     return r
 
 

@@ -36,8 +36,7 @@ def test_stream_equals_offline(tmp_path, gfile, mfile):
     text = strip_comments((G / gfile).read_text())   # what OctoPrint sends
     src = tmp_path / "in.gcode"
     src.write_text(text)
-    cfg = defaults()
-    cfg["order"]["enabled"] = False
+    cfg = defaults()   # ordering on: its search is bounded by expansions, so both runs agree
     offline = tmp_path / "out.gcode"
     stats = pipeline.process_file(str(src), str(M / mfile), str(offline), config=cfg, transform="none")
     assert stats["vertices_displaced"] > 0
