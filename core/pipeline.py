@@ -91,19 +91,21 @@ class Engine:
         t2 = time.perf_counter()
         lines, state = emit.write_layer(program, a, b, ps, plan, self.params, state)
         t3 = time.perf_counter()
+        # What was printed: the ordering's subpaths (split, maybe lifted), else the layer's own.
+        printed = plan.paths if plan.paths is not None else ps
         stats.update(t_antialias=t1 - t0, t_order=t2 - t1, t_write=t3 - t2,
-                     lines_in=b - a, lines_out=len(lines), e_change=_e_change(program, ps))
-        xy, top = ps.raised_points()
+                     lines_in=b - a, lines_out=len(lines), e_change=_e_change(program, ps, printed))
+        xy, top = printed.raised_points()
         below_next = PointGrid(xy, top - z, self.params.w / 2) if len(xy) else None
         return LayerResult(lines, stats, ps), state, below_next
 
 
-def _e_change(program: Program, ps: PathSet) -> float:
-    """Extrusion added (or removed) by the rewritten paths of a layer, mm of filament."""
-    total = 0.0
-    for p in np.nonzero(ps.touched)[0]:
-        total += float(ps.e[ps.path(int(p))].sum() - program.de[ps.line_start[p]:ps.line_stop[p]].sum())
-    return total
+def _e_change(program: Program, ps: PathSet, printed: PathSet) -> float:
+    """Extrusion added (or removed) by the rewritten paths of a layer, mm of filament: what the
+    printed paths lay down against what the source lines of the touched paths did."""
+    new = sum(float(printed.e[printed.path(int(p))].sum()) for p in np.nonzero(printed.touched)[0])
+    old = sum(float(program.de[ps.line_start[p]:ps.line_stop[p]].sum()) for p in np.nonzero(ps.touched)[0])
+    return new - old
 
 
 def make_engine(mesh_vertices: np.ndarray, mesh_faces: np.ndarray, params: Params, config: dict,
@@ -180,7 +182,7 @@ def _summary(program: Program, out: list[str], per_layer: list[dict], seconds: f
     s = {
         "lines_in": len(program.lines),
         "lines_out": len(out),
-        "e_in": float(program.de[program.de > 0].sum()),
+        "e_in": float(program.de[program.extruding].sum()),   # laid down by moves, retractions aside
         "vertices": int(sum(p.get("vertices", 0) for p in per_layer)),
         "vertices_displaced": int(sum(p.get("displaced", 0) for p in per_layer)),
         "max_delta": float(max((p.get("max_delta", 0.0) for p in per_layer), default=0.0)),
@@ -195,7 +197,9 @@ def _summary(program: Program, out: list[str], per_layer: list[dict], seconds: f
         s["t_order_p50"] = float(np.percentile(order_times, 50))
         s["t_order_p99"] = float(np.percentile(order_times, 99))
         s["t_order_max"] = float(np.max(order_times))
-    for key in ("subpaths", "cycles_broken", "seams_before", "seams_after"):
+    if any("lift_max" in p for p in per_layer):
+        s["lift_max"] = float(max(p.get("lift_max", 0.0) for p in per_layer))
+    for key in ("subpaths", "cycles_broken", "seams_before", "seams_after", "lifted", "ploughs_left"):
         if any(key in p for p in per_layer):
             s[key] = int(sum(p.get(key, 0) for p in per_layer))
     return s
