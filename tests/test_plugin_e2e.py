@@ -276,8 +276,14 @@ def live(server, tmp_path_factory):
         start("dome_live")
         record["mesh"] = daemon.status()["job"]["mesh"]
         server.plugin_status()  # the first read starts a refresh of the daemon's status
-        record["proxied"] = wait_for(lambda: server.plugin_status()["daemon"].get("status"), 10, 0.1,
-                                     "the daemon's status through the plugin")
+        def proxied_with_mesh():
+            # Each read returns the last status the plugin fetched and starts a refresh: poll
+            # until one fetched after the mesh went to the daemon comes back.
+            status = server.plugin_status()["daemon"].get("status")
+            mesh = ((status or {}).get("job") or {}).get("mesh") or {}
+            return status if mesh.get("name") == "dome_live.stl" else None
+
+        record["proxied"] = wait_for(proxied_with_mesh, 10, 0.1, "the daemon's status through the plugin")
         wait_for(lambda: len(_extrusions(peer.received[first:])) > 50, 20, 0.02, "the dome at the printer")
         server.post("/api/job", json={"command": "pause", "action": "pause"})
         record["paused"] = wait_for(lambda: daemon.status()["job"]["paused"], 10, 0.05, "daemon paused")
