@@ -19,7 +19,7 @@ antialias:
   min_feedrate: 13      # mm/s, F_min where height changes fastest (paper: 13 mm/s)
   overlap_reduction: true # reduce flow where a raised path overlaps the layer above (paper 3.3)
   roles:                # extrusion roles that are anti-aliased, by the slicer's ;TYPE: label
-    exclude: [skirt, brim, support, bridge, custom, wipe]
+    exclude: [skirt, brim, support, bridge, custom, wipe]  # roles left flat (substring of the label); a file without labels is anti-aliased everywhere but its first layer
   travel_clearance: 0.2 # mm, clearance above the highest raised bead when a travel is lifted
 
 order:
