@@ -132,6 +132,7 @@ def _binary_stl(data: bytes) -> tuple[np.ndarray, np.ndarray] | None:
 
 
 def _read_bytes(display: str, path: str, data: bytes | None) -> bytes:
+    """The file's bytes (or the upload's); a missing, unreadable or empty file is a MeshError."""
     if data is None:
         if not os.path.isfile(path):
             raise MeshError(f"{display}: no such file")
@@ -150,16 +151,6 @@ def _read_scene(display: str, fmt: str, path: str, data: bytes | None):
     import trimesh  # deferred: importing trimesh costs ~0.3 s, the CLI's --help should not pay it
 
     data = _read_bytes(display, path, data)
-    if data is None:
-        if not os.path.isfile(path):
-            raise MeshError(f"{display}: no such file")
-        try:
-            with open(path, "rb") as fh:
-                data = fh.read()
-        except OSError as exc:
-            raise MeshError(f"{display}: cannot read: {exc.strerror or exc}") from None
-    if len(data) == 0:
-        raise MeshError(f"{display}: file is empty")
     if fmt == "3mf":
         _check_zip_size(display, data)
     try:
