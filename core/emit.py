@@ -105,9 +105,7 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
         if src_idx:
             cand = np.concatenate([x for x, _ in src_idx])
             pos = np.concatenate([np.full(len(x), k) for x, k in src_idx])
-            sx = program.start_xyz[cand]
-            ex = program.xyz[cand]
-            moved = np.linalg.norm(ex[:, :2] - sx[:, :2], axis=1) > 1e-9
+            moved = program.moved_xy[cand]
             sel = (program.kind[cand] == MOVE) & (program.de[cand] <= 1e-9) & moved
             tr = cand[sel]
             if len(tr):
@@ -199,12 +197,13 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
             emit(f"G92 E{fmt(src_e_before, 5)}")
         st.e = None
 
+    moved_xy = program.moved_xy
     for pos, item in enumerate(plan.items):
         if item[0] == "src":
             realign(item[1])
             for i in range(item[1], item[2]):
                 k = program.kind[i]
-                moved = bool(np.linalg.norm(program.xyz[i, :2] - program.start_xyz[i, :2]) > 1e-9)
+                moved = bool(moved_xy[i])
                 if (k == MOVE or k == ARC) and cur["xy"] is not None:
                     # The printer is off the source's track (a path was moved away): get back
                     # before anything that moves relative to where the source thinks it is.
@@ -312,8 +311,7 @@ def _next_is_full_travel(program: Program, b: int) -> bool:
     for i in range(b, min(len(program), b + 200)):
         k = program.kind[i]
         if k == MOVE or k == ARC:
-            moved = np.linalg.norm(program.xyz[i, :2] - program.start_xyz[i, :2]) > 1e-9
-            if not moved:
+            if not program.moved_xy[i]:
                 continue
             return k == MOVE and program.de[i] <= 1e-9 and bool(_XY_BOTH.search(_code_upper(program.lines[i])))
     return False

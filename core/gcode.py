@@ -84,11 +84,15 @@ class Program:
         return prev
 
     @cached_property
+    def moved_xy(self) -> np.ndarray:
+        """(n,) bool: the line moves the nozzle in XY."""
+        d = self.xyz[:, :2] - self.start_xyz[:, :2]
+        return np.einsum("ij,ij->i", d, d) > 1e-12
+
+    @cached_property
     def extruding(self) -> np.ndarray:
         """Moves that lay down material while moving in XY: the ones that make a layer."""
-        d = self.xyz[:, :2] - self.start_xyz[:, :2]
-        moved = np.einsum("ij,ij->i", d, d) > 1e-12
-        return ((self.kind == MOVE) | (self.kind == ARC)) & (self.de > 1e-9) & moved
+        return ((self.kind == MOVE) | (self.kind == ARC)) & (self.de > 1e-9) & self.moved_xy
 
     def role_names(self) -> np.ndarray:
         return np.asarray(self.roles, dtype=object)[self.role]
