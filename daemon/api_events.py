@@ -65,9 +65,11 @@ class EventHub:
         self.sent_events = 0
         self._dirty = asyncio.Event()
         self._tasks: list[asyncio.Task] = []
+        self._closing = False
 
     # -- lifecycle
     def start(self) -> None:
+        self._closing = False
         if not self._tasks:
             self._tasks = [asyncio.ensure_future(self._read_bus()), asyncio.ensure_future(self._tick())]
 
@@ -76,11 +78,13 @@ class EventHub:
             # GOING_AWAY tells the dashboard the daemon is restarting: it reconnects.
             with contextlib.suppress(Exception):
                 await client.ws.close(code=WSCloseCode.GOING_AWAY, message=b"daemon stopping")
+        self._closing = True
         for task in self._tasks:
             task.cancel()
-        for task in self._tasks:
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await task
+        # Python 3.11's wait_for can swallow a cancel that lands as its inner wait completes
+        # (bpo-42130); the loops also check _closing, and shutdown never waits for them long.
+        if self._tasks:
+            await asyncio.wait(self._tasks, timeout=2.0)
         self._tasks = []
 
     # -- state
@@ -135,7 +139,7 @@ class EventHub:
             bus.unsubscribe(queue)
 
     async def _tick(self) -> None:
-        while True:
+        while not self._closing:
             with contextlib.suppress(asyncio.TimeoutError):
                 await asyncio.wait_for(self._dirty.wait(), self.idle)
             self._dirty.clear()
