@@ -108,6 +108,9 @@ class StreamEngine:
         self._samples: list[tuple[float, np.ndarray, np.ndarray]] = []   # (z, xy min, xy max)
         self.stats_total = {"processed": 0, "passed": 0}
         self.retraction = RetractionLearner()
+        # Z of the first layer: a host that pauses mid-layer can split it, and whatever is at
+        # this height (skirt, brim, purge lines) is never anti-aliased nor used for placement.
+        self.first_z: float | None = None
         if self.mode in ("none", "explicit", "3mf"):
             off = np.zeros(3) if self.offset is None else np.asarray(self.offset, float)
             if self.mode == "none" or self.mode == "3mf":
@@ -141,6 +144,8 @@ class StreamEngine:
         prev = self.z_done[-1] if self.z_done else None
         h = (z - prev) if (z is not None and prev is not None) else float("nan")
         self.done[k] = _Layer(self.open, self.open_start, z, h)
+        if self.first_z is None and z is not None:
+            self.first_z = z
         self.z_done.append(z if z is not None else (prev or 0.0))
         self.index += 1
         self.open = []
@@ -181,8 +186,12 @@ class StreamEngine:
         self.printer = emit.PrinterState()
         self.below = None
 
+    def _on_first_layer(self, k: int, layer: _Layer) -> bool:
+        return k == 0 or (layer.z is not None and self.first_z is not None
+                          and abs(layer.z - self.first_z) <= 1e-4)
+
     def _skip_reason(self, k: int, layer: _Layer, prog: Program) -> str | None:
-        if k == 0:
+        if self._on_first_layer(k, layer):
             return "first layer"
         if self.engine is None:
             return self.placement_error or "placing the mesh"
@@ -195,7 +204,7 @@ class StreamEngine:
     # ---- placement ------------------------------------------------------------------------------
     def _register(self, prog: Program, k: int, layer: _Layer) -> None:
         """Collect object extrusion extents from layers 1.. and fix the XY offset from them."""
-        if k == 0 or layer.z is None:
+        if self._on_first_layer(k, layer) or layer.z is None:
             return
         ext = prog.extruding.copy()
         if len(prog.roles) > 1:

@@ -65,6 +65,7 @@ class SublayerPlugin(
         self._sender: Optional[Worker] = None
         self._lock = threading.Lock()
         self._waiting: Dict[str, List[str]] = {}  # G-code path -> object names, no mesh yet
+        self._tried: Dict[str, tuple] = {}  # G-code path -> the pair of files it was last queued with
         self._progress: Dict[str, float] = {}
         self._results: List[Dict[str, Any]] = []  # recent results and errors, newest last
         self._daemon_status: Dict[str, Any] = {"reachable": None}
@@ -182,7 +183,8 @@ class SublayerPlugin(
                 self._waiting[path] = names
             self._send({"type": "waiting", "path": path, "objects": names})
             return
-        self.queue_processing(path, mesh)
+        if not self._already_tried(path, mesh):
+            self.queue_processing(path, mesh)
 
     def _on_mesh_added(self, mesh: str) -> None:
         files = self._files()
@@ -198,8 +200,28 @@ class SublayerPlugin(
             chosen = self._meta(path).get("chosen_mesh")
             if chosen and chosen != mesh:
                 continue
+            if self._already_tried(path, mesh):
+                continue
             if self._file_manager.file_exists(LOCAL, path) and not self._is_processed(path):
                 self.queue_processing(path, mesh)
+
+    def _pair_stamp(self, gcode: str, mesh: str) -> tuple:
+        """The pair as files on disk: a re-upload of either changes it."""
+        stamp: list = [mesh]
+        for path in (gcode, mesh):
+            try:
+                st = os.stat(self._file_manager.path_on_disk(LOCAL, path))
+                stamp += [st.st_mtime_ns, st.st_size]
+            except OSError:
+                stamp += [None, None]
+        return tuple(stamp)
+
+    def _already_tried(self, gcode: str, mesh: str) -> bool:
+        """The upload of a pair fires FileAdded for both files, in either order: the second event
+        must not process (or fail) the same pair again."""
+        with self._lock:
+            tried = self._tried.get(gcode)
+        return tried is not None and tried == self._pair_stamp(gcode, mesh)
 
     def _output_for(self, path: str) -> str:
         naming = self._settings.get(["output_naming"])
@@ -230,6 +252,7 @@ class SublayerPlugin(
         )
         with self._lock:
             self._waiting.pop(path, None)
+            self._tried[path] = self._pair_stamp(path, mesh)
         queued = self._worker.submit(path, lambda: self._run(job))
         if queued:
             self._logger.info("Queued %s with mesh %s -> %s", path, mesh, job.output)

@@ -65,3 +65,35 @@ def test_mismatched_mesh_passes_through():
     out = stream_through(eng, lines)
     assert out == lines
     assert "does not match" in eng.status()["placement_error"]
+
+
+def test_a_first_layer_split_by_a_quiet_host_is_neither_placed_on_nor_changed():
+    """A host pausing inside the first layer closes it early (the daemon's idle close): the rest
+    of the first layer, skirt and all, must still pass through and stay out of the placement."""
+    text = strip_comments((G / "dome_h0.6_prusa_rel.gcode").read_text())
+    lines = [l for l in text.split("\n") if l]
+    mesh, _ = mesh_mod.load_mesh(M / "dome.stl")
+    eng = stream.make_engine(mesh, "auto", defaults())
+    prog_lines = []
+    out: list[str] = []
+    extrusions = 0
+    for line in lines:
+        k = eng.feed(line)
+        if k is not None:
+            out += eng.process(k)[0]
+        prog_lines.append(line)
+        if line.startswith("G1") and " E" in line and ("X" in line or "Y" in line):
+            extrusions += 1
+            if extrusions == 10:          # the host goes quiet ten extrusions into the first layer
+                k = eng.close()
+                out += eng.process(k)[0]
+    k = eng.close()
+    if k is not None:
+        out += eng.process(k)[0]
+    st = eng.status()
+    assert st["placed"] and st["placement_error"] is None
+    assert np.allclose(st["offset"][:2], [0.0, 0.0], atol=0.1)
+    # Everything up to the second layer's first extrusion went through as sent.
+    from sublayer.core import gcode, layers
+    lay = layers.split(gcode.parse(lines))
+    assert out[: lay.start[1]] == lines[: lay.start[1]]

@@ -385,7 +385,7 @@ def test_bad_setting_names_the_key(fresh):
     fresh.add(WEDGE_GCODE, "wedge10.gcode")
     fresh.settle()
     errors = fresh.of_type("error")
-    assert len(errors) == 1 and "nozzle.outer_diameter" in errors[0]["message"]
+    assert len(errors) == 1 and "nozzle.outer_diameter" in errors[0]["message"], fresh.messages
     assert not fresh.fm.file_exists("local", "wedge10.aa.gcode")
 
 
