@@ -143,14 +143,7 @@ def travel_lines(src_xyz: tuple, dst_xyz: tuple, need_z: float, rel_e: bool, e_a
     f = cur_f
     retract = dist >= r.min_travel and (r.firmware or r.length > 0)
     if retract:
-        if r.firmware:
-            out.append("G10")
-        elif rel_e:
-            out.append(f"G1 E{fmt(-r.length, 5)} F{fmt(r.speed, 1)}")
-            f = r.speed
-        else:
-            out.append(f"G1 E{fmt(e_abs - r.length, 5)} F{fmt(r.speed, 1)}")
-            f = r.speed
+        f = _e_move(out, r.firmware, "G10", rel_e, -r.length, e_abs - r.length, r.speed, f)
     z = src_xyz[2]
     up = max(z, need_z if np.isfinite(need_z) else -np.inf, dst_xyz[2])
     if retract and r.hop > 0:
@@ -164,13 +157,17 @@ def travel_lines(src_xyz: tuple, dst_xyz: tuple, need_z: float, rel_e: bool, e_a
     if abs(z - dst_xyz[2]) > 5e-4:
         out.append(f"G1 Z{fmt(dst_xyz[2], 3)}")
     if retract:
-        if r.firmware:
-            out.append("G11")
-        elif rel_e:
-            out.append(f"G1 E{fmt(r.restart, 5)} F{fmt(r.restart_speed, 1)}")
-            f = r.restart_speed
-        else:
-            # Unretract by the file's restart amount would drift the count: return to e_abs.
-            out.append(f"G1 E{fmt(e_abs, 5)} F{fmt(r.restart_speed, 1)}")
-            f = r.restart_speed
+        # In absolute mode, go back to e_abs itself: unretracting by the file's restart amount
+        # would drift the count.
+        f = _e_move(out, r.firmware, "G11", rel_e, r.restart, e_abs, r.restart_speed, f)
     return out, f
+
+
+def _e_move(out: list[str], firmware: bool, fw_cmd: str, rel_e: bool, rel_amount: float,
+            abs_value: float, speed: float, f: float) -> float:
+    """A retraction or its undo, the way the file does them; returns the feed rate after it."""
+    if firmware:
+        out.append(fw_cmd)
+        return f
+    out.append(f"G1 E{fmt(rel_amount if rel_e else abs_value, 5)} F{fmt(speed, 1)}")
+    return speed
