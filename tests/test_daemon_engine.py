@@ -38,8 +38,7 @@ async def test_printer_gets_what_sublayer_process_writes(tmp_path):
     expected = harness.strip(offline.read_text())
 
     cfg = harness.daemon_config(tmp_path, buffer={"layer_deadline": 1000}, order={"enabled": False})
-    printer = RawPrinter(cfg["printer"]["port"])
-    try:
+    with RawPrinter(cfg["printer"]["port"]) as printer:
         async with harness.running_daemon(cfg) as d:
             info = await d.set_mesh(mfile, mpath.read_bytes(), "none")
             assert info["engine"]
@@ -52,8 +51,6 @@ async def test_printer_gets_what_sublayer_process_writes(tmp_path):
             host.close()
         assert snap["counters"]["layers_processed"] > 0
         assert set(snap["counters"]["passed_reasons"]) <= {"first layer"}
-    finally:
-        printer.close()
     got = harness.job_only(printer.received)   # immediates (M105...) jump the queue by design
     assert got == harness.job_only(expected)
     assert got != harness.job_only(sent)
@@ -63,8 +60,7 @@ async def test_mesh_is_replaced_cleared_and_validated(tmp_path):
     from sublayer.core.mesh import MeshError
     meshes = ROOT / "fixtures" / "meshes"
     cfg = harness.daemon_config(tmp_path)
-    printer = RawPrinter(cfg["printer"]["port"])
-    try:
+    with RawPrinter(cfg["printer"]["port"]) as printer:
         async with harness.running_daemon(cfg) as d:
             assert d.assembler.engine is None                      # no mesh: pass-through
             await d.set_mesh("wedge10.stl", (meshes / "wedge10.stl").read_bytes(), "auto")
@@ -77,5 +73,3 @@ async def test_mesh_is_replaced_cleared_and_validated(tmp_path):
             assert d.snapshot()["job"]["mesh"] == "dome.stl"       # a bad upload changes nothing
             d.clear_mesh()
             assert d.assembler.engine is None and d.snapshot()["job"]["mesh"] is None
-    finally:
-        printer.close()

@@ -41,8 +41,7 @@ async def _interrupt_print(cfg, printer: RawPrinter, fault, at: int = 200):
 @pytest.mark.parametrize("fault", ["reset", "unplug"])
 async def test_board_reset_or_unplug_aborts_the_job(tmp_path, fault):
     cfg = harness.daemon_config(tmp_path)
-    printer = RawPrinter(cfg["printer"]["port"])
-    try:
+    with RawPrinter(cfg["printer"]["port"]) as printer:
         async with harness.running_daemon(cfg) as d:
             action = printer.reset if fault == "reset" else printer.vanish
             host, before = await _interrupt_print(cfg, printer, action)
@@ -63,14 +62,11 @@ async def test_board_reset_or_unplug_aborts_the_job(tmp_path, fault):
             assert printer.received[len(got):] == SMALL
             assert any(e["level"] == "error" for e in d.snapshot()["log"])
             host.close()
-    finally:
-        printer.close()
 
 
 async def test_host_disconnects_and_reconnects_mid_print(tmp_path):
     cfg = harness.daemon_config(tmp_path)
-    printer = RawPrinter(cfg["printer"]["port"])
-    try:
+    with RawPrinter(cfg["printer"]["port"]) as printer:
         async with harness.running_daemon(cfg):
             host = await _start_host(cfg)
             await asyncio.to_thread(host.print_lines, JOB[:150])
@@ -81,15 +77,12 @@ async def test_host_disconnects_and_reconnects_mid_print(tmp_path):
             await harness.until(lambda: len(printer.received) >= len(JOB), 5, "whole job")
             host.close()
         assert printer.received == JOB
-    finally:
-        printer.close()
 
 
 @pytest.mark.parametrize("engine", [False, True])
 async def test_m112_with_a_full_buffer_goes_first(tmp_path, engine):
     cfg = harness.daemon_config(tmp_path, buffer={"max_layers": 2, "layer_deadline": 100})
-    printer = RawPrinter(cfg["printer"]["port"])
-    try:
+    with RawPrinter(cfg["printer"]["port"]) as printer:
         async with harness.running_daemon(cfg, IdentityEngine if engine else None) as d:
             host = await _start_host(cfg)
             printer.hold.set()                   # the board stops answering: the buffer fills
@@ -106,14 +99,11 @@ async def test_m112_with_a_full_buffer_goes_first(tmp_path, engine):
             assert d.assembler.buffered == 0 and d.printer.state == "halted"
             assert any("M112" in m for m in host.messages)
             host.close()
-    finally:
-        printer.close()
 
 
 async def test_lost_ok_is_recovered_by_an_m105_probe(tmp_path):
     cfg = harness.daemon_config(tmp_path, printer={"timeout": 0.3})
-    printer = RawPrinter(cfg["printer"]["port"], drop_ok_at=[30])
-    try:
+    with RawPrinter(cfg["printer"]["port"], drop_ok_at=[30]) as printer:
         async with harness.running_daemon(cfg) as d:
             host = await _start_host(cfg)
             await asyncio.to_thread(host.print_lines, JOB[:100])
@@ -121,14 +111,11 @@ async def test_lost_ok_is_recovered_by_an_m105_probe(tmp_path):
             assert d.printer.counters["timeouts"] == 1
             host.close()
         assert [r for r in printer.received if r != "M105"] == JOB[:100]
-    finally:
-        printer.close()
 
 
 async def test_character_counting_with_resends(tmp_path):
     cfg = harness.daemon_config(tmp_path, printer={"rx_buffer": 128})
-    printer = RawPrinter(cfg["printer"]["port"], resend_at=[20, 21, 150, 300])
-    try:
+    with RawPrinter(cfg["printer"]["port"], resend_at=[20, 21, 150, 300]) as printer:
         # with an engine the buffer holds whole layers, so the window really fills
         async with harness.running_daemon(cfg, IdentityEngine) as d:
             host = await _start_host(cfg)
@@ -139,15 +126,12 @@ async def test_character_counting_with_resends(tmp_path):
             assert d.printer.max_inflight > 2
             host.close()
         assert printer.received == JOB
-    finally:
-        printer.close()
 
 
 @pytest.mark.parametrize("engine", [False, True])
 async def test_host_with_several_lines_in_flight_never_waits_forever(tmp_path, engine):
     cfg = harness.daemon_config(tmp_path, printer={"rx_buffer": 128}, buffer={"max_lines": 40})
-    printer = RawPrinter(cfg["printer"]["port"])
-    try:
+    with RawPrinter(cfg["printer"]["port"]) as printer:
         async with harness.running_daemon(cfg, IdentityEngine if engine else None) as d:
             host = await _start_host(cfg)
             await asyncio.to_thread(host.print_window, JOB * 8, 8)
@@ -155,22 +139,17 @@ async def test_host_with_several_lines_in_flight_never_waits_forever(tmp_path, e
             assert host.oks == 8 * len(JOB) + 1 and d.host.owed_oks == 0
             host.close()
         assert printer.received == JOB * 8
-    finally:
-        printer.close()
 
 
 async def test_printer_halt_aborts_and_is_relayed(tmp_path):
     cfg = harness.daemon_config(tmp_path)
-    printer = RawPrinter(cfg["printer"]["port"])
-    try:
+    with RawPrinter(cfg["printer"]["port"]) as printer:
         async with harness.running_daemon(cfg) as d:
             host, before = await _interrupt_print(cfg, printer, lambda: printer.say("Error:MAXTEMP triggered, system stopped! Heater_ID: 0"))
             assert d.printer.state == "halted" and d.job["aborted"]
             assert any("MAXTEMP" in m for m in host.messages)
             assert len(printer.received) <= before + 1
             host.close()
-    finally:
-        printer.close()
 
 
 async def test_malformed_host_lines_never_reach_the_printer(tmp_path):

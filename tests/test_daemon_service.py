@@ -99,8 +99,7 @@ async def test_cancel_marker_line_drops_what_is_buffered(tmp_path):
 
 async def test_pause_holds_and_resume_continues_in_order(tmp_path):
     cfg = harness.daemon_config(tmp_path)
-    printer = RawPrinter(cfg["printer"]["port"])
-    try:
+    with RawPrinter(cfg["printer"]["port"]) as printer:
         async with harness.running_daemon(cfg, IdentityEngine) as d:
             host = await _host(cfg)
             await asyncio.to_thread(host.print_lines, JOB[:150])   # the last layer is still open
@@ -120,8 +119,6 @@ async def test_pause_holds_and_resume_continues_in_order(tmp_path):
             with pytest.raises(ValueError):
                 await d.job_action("explode")
             host.close()
-    finally:
-        printer.close()
 
 
 async def test_engine_replacement_reaches_the_printer_in_place(tmp_path):
@@ -131,8 +128,7 @@ async def test_engine_replacement_reaches_the_printer_in_place(tmp_path):
             return [f"M117 layer {k}"] + lines, stats
 
     cfg = harness.daemon_config(tmp_path)
-    printer = RawPrinter(cfg["printer"]["port"])
-    try:
+    with RawPrinter(cfg["printer"]["port"]) as printer:
         async with harness.running_daemon(cfg, Marking) as d:
             host = await _host(cfg)
             await asyncio.to_thread(host.print_lines, JOB)
@@ -141,8 +137,6 @@ async def test_engine_replacement_reaches_the_printer_in_place(tmp_path):
         marks = [i for i, r in enumerate(printer.received) if r.startswith("M117 layer")]
         assert len(marks) == 8 and marks[0] == 0   # layer 0 holds the start code and the first layer
         assert [r for r in printer.received if not r.startswith("M117 layer")] == JOB
-    finally:
-        printer.close()
 
 
 async def test_sd_notify_ready_and_watchdog(tmp_path, monkeypatch):

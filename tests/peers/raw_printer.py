@@ -74,6 +74,12 @@ class RawPrinter:
             self.halted = False
             self._say(b"start\n")
 
+    def __enter__(self) -> "RawPrinter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
     def close(self) -> None:
         if self._alive:
             self._alive = False
