@@ -235,7 +235,7 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
                                 emit(_without_z(lines[i]))
                                 emit(f"G1 Z{fmt(z_after, 3)}")
                                 st.z = None
-                                _track_f(program, i, st)
+                                st.f = None
                                 cur["line"], cur["xy"] = i, None
                                 continue
                             st.z = None
@@ -324,7 +324,3 @@ def _code_upper(line: str) -> str:
 def _without_z(line: str) -> str:
     code, sep, comment = line.partition(";")
     return re.sub(r"\s*[Zz]\s*[-+]?(?:\d+\.?\d*|\.\d+)", "", code).rstrip() + (" ;" + comment if sep else "")
-
-
-def _track_f(program: Program, i: int, st: PrinterState) -> None:
-    st.f = None

@@ -22,10 +22,7 @@ from .gcode import Program, join, parse
 from .retraction import RetractionLearner
 from .spatial import PointGrid
 
-try:  # ordering lands in its own module; without it paths print in place
-    from .order import order_layer
-except ImportError:  # pragma: no cover - only while order.py does not exist
-    order_layer = None
+from .order import order_layer
 
 
 OBJECT_EXCLUDE = ("skirt", "brim", "custom", "wipe", "purge", "prime")
@@ -83,7 +80,7 @@ class Engine:
         ps = antialias.displace(program, a, b, z, h, self.caster, self.params, below)
         t1 = time.perf_counter()
         stats = dict(ps.stats)
-        if reorder and order_layer is not None and self.order.get("enabled", True) and ps.touched.any():
+        if reorder and self.order.get("enabled", True) and ps.touched.any():
             plan, ostats = order_layer(program, a, b, ps, self.params, self.order)
             stats.update(ostats)
         else:

@@ -42,15 +42,10 @@ def main() -> int:
     print(summary(stats, time.perf_counter() - t0))
 
     step("2. sublayer evaluate: flat 0.6 mm vs anti-aliased 0.6 mm vs flat 0.2 mm")
-    try:
-        from sublayer.core.report import evaluate_files
-    except ImportError:
-        print("   (evaluation not available in this build)")
-    else:
-        report = evaluate_files(str(mesh), [str(flat06), str(aa06), str(flat02)], str(OUT / "report"), cfg)
-        if isinstance(report, dict) and report.get("table"):
-            print(report["table"])
-        print(f"   report: {OUT / 'report' / 'index.html'}")
+    from sublayer.core.report import evaluate_files
+    report = evaluate_files(str(mesh), [str(flat06), str(aa06), str(flat02)], str(OUT / "report"), cfg)
+    print(report["table"])
+    print(f"   report: {OUT / 'report' / 'index.html'}")
 
     step("3. sublayer serve --printer virtual --mesh wedge10.stl, and the print streamed through it")
     return asyncio.run(_stream(cfg, str(mesh), str(flat06)))

@@ -26,7 +26,7 @@ import time
 from collections import OrderedDict, deque
 from typing import Callable, Optional
 
-from sublayer.core import config as config_mod
+from sublayer.core import config as config_mod, stream
 
 from . import lineproto, sdnotify
 from .assembler import Assembler, LayerEngine
@@ -62,28 +62,9 @@ class _LogRing(logging.Handler):
                 pass
 
 
-def _engine_factory_for(mesh, transform: str, config: dict) -> Optional[Callable[[], LayerEngine]]:
-    """The core engine for a loaded mesh (sublayer.core.stream.make_engine), if available."""
-    try:
-        from sublayer.core import stream   # delivered by the core engine issue
-    except ImportError:
-        log.warning("core engine (sublayer.core.stream) not available: mesh kept, printing pass-through")
-        return None
-    full = _with_defaults(config)
-    return lambda: stream.make_engine(mesh, transform, full)
-
-
-def _with_defaults(config: dict) -> dict:
-    """The documented defaults under whatever sections the caller's config sets (the CLI passes
-    a validated full config; tests and the API may pass only the daemon's sections)."""
-    from sublayer.core.config import defaults
-    full = defaults()
-    for section, values in config.items():
-        if isinstance(values, dict) and isinstance(full.get(section), dict):
-            full[section] = {**full[section], **values}
-        else:
-            full[section] = values
-    return full
+def _engine_factory_for(mesh, transform: str, config: dict) -> Callable[[], LayerEngine]:
+    """The core engine for a loaded mesh: a fresh StreamEngine per job over one prepared caster."""
+    return lambda: stream.make_engine(mesh, transform, config)
 
 
 def _load_and_prepare(name: str, data: bytes, transform: str):
@@ -91,11 +72,7 @@ def _load_and_prepare(name: str, data: bytes, transform: str):
     from sublayer.core.mesh import load_mesh, parse_transform
     parse_transform(transform)
     mesh, warnings = load_mesh(name, data=data)
-    try:
-        from sublayer.core import stream
-        stream.prepare(mesh)
-    except ImportError:
-        pass
+    stream.prepare(mesh)
     return mesh, warnings
 
 
