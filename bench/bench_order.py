@@ -49,8 +49,20 @@ def run_job(gcode: Path, mesh_path: Path) -> dict:
     placed = pipeline.place_for(program, lay, mesh, "none", params, gcode.name)
     engine = pipeline.make_engine(placed.vertices, placed.faces, params, cfg)
     res = {"layers": len(lay), "budget_ms": float(cfg["order"]["time_budget"])}
+    # CPU time of the ordering alone (robust to a shared machine's load): wrap the engine's hook.
+    cpu_order: list[float] = []
+    inner = pipeline.order_layer
+
+    def timed(*args, **kwargs):
+        c0 = time.process_time()
+        try:
+            return inner(*args, **kwargs)
+        finally:
+            cpu_order.append(time.process_time() - c0)
+
+    pipeline.order_layer = timed
     for reorder in (False, True):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out: list[str] = []
         per = []
         state, below = emit.PrinterState(), None
@@ -63,9 +75,11 @@ def run_job(gcode: Path, mesh_path: Path) -> dict:
             r, state, below = engine.layer(program, a, b, float(lay.z[k]), float(lay.h[k]), state, below, reorder)
             out.extend(r.lines)
             per.append(r.stats)
-        total = time.perf_counter() - t0
+        total, cpu = time.perf_counter() - t0, time.process_time() - c0
         chk = check_program(parse(out), params, float(cfg["order"]["plough_tolerance"]))
-        res[reorder] = {"total": total, "per": per, "check": chk, "lines": len(out)}
+        res[reorder] = {"total": total, "cpu": cpu, "per": per, "check": chk, "lines": len(out)}
+    pipeline.order_layer = inner
+    res["cpu_order"] = np.array(cpu_order) * 1e3
     return res
 
 
@@ -83,6 +97,9 @@ def report(name: str, r: dict) -> list[str]:
         f"{name}: {r['layers']} layers, {len(touched)} reordered",
         f"  order time per layer  p50 {np.percentile(t_order, 50):.1f} ms, p99 {np.percentile(t_order, 99):.1f} ms, "
         f"max {t_order.max():.1f} ms (budget {r['budget_ms']:.0f} ms for the search)",
+        f"  order CPU per layer   p50 {np.percentile(r['cpu_order'], 50):.1f} ms, p99 {np.percentile(r['cpu_order'], 99):.1f} ms, "
+        f"max {r['cpu_order'].max():.1f} ms; total {r['cpu_order'].sum() / 1e3:.2f} s CPU "
+        f"(passes: in place {a['cpu']:.2f} s, ordered {o['cpu']:.2f} s CPU)",
         f"  time                  in place {a['total']:.2f} s, ordered {o['total']:.2f} s; added {added:.2f} s = "
         f"{added / max(core, 1e-9):.2f} x the core stage (anti-alias {core:.2f} s); order alone {t_order.sum() / 1e3:.2f} s",
         f"  subpaths              {sum(p.get('subpaths', 0) for p in touched):,} from "

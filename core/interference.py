@@ -24,7 +24,7 @@ import math
 
 import numpy as np
 
-from .spatial import PointGrid, sample_segments
+from .spatial import SegmentGrid
 
 
 def eps(w: float, tau: float, alpha_deg: float, dh: float) -> float:
@@ -40,41 +40,18 @@ def surface_height(d: np.ndarray, w: float, tau: float, alpha_deg: float) -> np.
 
 
 def closest_pairs(q: np.ndarray, sa: np.ndarray, sb: np.ndarray, radius: float,
-                  step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                  step: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Every (query, segment) pair whose XY distance is <= radius.
 
     q (Q,2) points; segments sa[i] -> sb[i] (S,2). Returns query index, segment index, the
-    distance and the parameter t in [0, 1] of the segment's closest point. Segments are sampled
-    every `step` into a PointGrid; the exact distance is then taken to the segment itself.
+    distance and the parameter t in [0, 1] of the segment's closest point, sorted by query then
+    segment. The segments go into a spatial.SegmentGrid (each candidate pair comes up once);
+    `step` is accepted for older callers and not needed.
     """
     q = np.asarray(q, float).reshape(-1, 2)
-    sa = np.asarray(sa, float).reshape(-1, 2)
-    sb = np.asarray(sb, float).reshape(-1, 2)
-    none = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
     if len(q) == 0 or len(sa) == 0:
-        return none
-    # Sampling a segment every `radius` is enough (its nearest point is within half a step of
-    # a sample) and far cheaper than the callers' finer step: fewer duplicate candidates.
-    step = max(step, radius)
-    pts, seg = sample_segments(sa, sb, step)
-    r_grid = radius + step / 2.0
-    grid = PointGrid(pts, seg, r_grid)
-    qi, pi = grid.pairs(q, r_grid)
-    if len(qi) == 0:
-        return none
-    si = seg[pi]
-    key = np.sort(qi * len(sa) + si)       # np.sort + diff: much faster than np.unique here
-    key = key[np.concatenate([[True], key[1:] != key[:-1]])]
-    qi, si = key // len(sa), key % len(sa)
-    a, b = sa[si], sb[si]
-    ab = b - a
-    l2 = np.einsum("ij,ij->i", ab, ab)
-    t = np.where(l2 > 1e-18, np.einsum("ij,ij->i", q[qi] - a, ab) / np.maximum(l2, 1e-18), 0.0)
-    t = np.clip(t, 0.0, 1.0)
-    c = a + ab * t[:, None]
-    d = np.linalg.norm(q[qi] - c, axis=1)
-    ok = d <= radius
-    return qi[ok], si[ok], d[ok], t[ok]
+        return (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
+    return SegmentGrid(sa, sb, radius).closest(q)
 
 
 def local_nearest(qi: np.ndarray, si: np.ndarray, d: np.ndarray, t: np.ndarray,
@@ -155,6 +132,8 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
     seg_len = np.linalg.norm(p1[ei, :2] - p0[ei, :2], axis=1)
     s0 = np.concatenate([[0.0], np.cumsum(seg_len)[:-1]])
     btop = np.maximum(p0[ei, 2], p1[ei, 2])
+    slo = np.minimum(p0[ei, :2], p1[ei, :2])
+    shi = np.maximum(p0[ei, :2], p1[ei, :2])
     joined = np.concatenate([path[1:] == path[:-1], [False]])
     idx = np.arange(len(ei))
     next_seg = np.where(joined, idx + 1, -1)
@@ -198,6 +177,13 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
             cl = line_of[c0:c1]
             rise = min(float(btop[cand].max() - zmin), 2.0)
             reach = (tau + w) / 2.0 + rise * cot + 1e-6
+            # Beads whose box is beyond reach of the chunk's box have no pairs: leave them out
+            # before the grid is built (the lookback holds thousands of rows).
+            qlo = cq[:, :2].min(axis=0) - reach
+            qhi = cq[:, :2].max(axis=0) + reach
+            cand = cand[(slo[cand] <= qhi).all(axis=1) & (shi[cand] >= qlo).all(axis=1)]
+            if len(cand) == 0:
+                continue
             qi, ci, d, ts = closest_pairs(cq[:, :2], p0[ei[cand], :2], p1[ei[cand], :2], reach, step)
             si = cand[ci]
             keep = ei[si] < cl[qi]

@@ -86,3 +86,106 @@ def sample_segments(a: np.ndarray, b: np.ndarray, step: float) -> tuple[np.ndarr
     t = t / np.repeat(n, n + 1)
     pts = a[seg] + (b[seg] - a[seg]) * t[:, None]
     return pts, seg
+
+
+def _runs(n: np.ndarray) -> np.ndarray:
+    """0..n[i]-1 for every i, concatenated: a vectorised "arange per row"."""
+    return np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+
+
+class SegmentGrid:
+    """Segments a[i] -> b[i] registered in every cell of a uniform XY grid that their radius-r
+    neighbourhood can reach, so that a query looks at its own cell only: each (query, segment)
+    candidate comes up once (no dedupe) and in (query, segment) order.
+
+    A segment is registered column by column: in the column's strip, the cells between the
+    lowest and highest Y of the part of the segment within r of the strip, widened by r. Cells
+    are a fraction of r wide, which keeps the candidates close to the segment's true reach.
+    """
+
+    def __init__(self, a: np.ndarray, b: np.ndarray, radius: float, cell: float | None = None,
+                 max_cells: int = 1 << 22) -> None:
+        self.a = np.asarray(a, float).reshape(-1, 2)
+        self.b = np.asarray(b, float).reshape(-1, 2)
+        self.radius = float(radius)
+        # Registered a hair wider than the radius: a pair at exactly r is never lost to rounding.
+        r = self.radius * (1 + 1e-9) + 1e-12
+        S = len(self.a)
+        c = max(float(cell) if cell else r / 2.0, 1e-6)
+        if S == 0:
+            self.cell, self.origin, self.shape = c, np.zeros(2), (1, 1)
+            self.seg, self.starts = np.zeros(0, np.int64), np.zeros(2, np.int64)
+            return
+        lo = np.minimum(self.a, self.b).min(axis=0) - r
+        hi = np.maximum(self.a, self.b).max(axis=0) + r
+        ext = hi - lo
+        # A huge, sparse extent (a few far segments) must not make a huge grid.
+        c = max(c, float(np.sqrt(ext[0] * ext[1] / max_cells)))
+        self.cell, self.origin = c, lo
+        nx, ny = int(ext[0] // c) + 1, int(ext[1] // c) + 1
+        self.shape = (nx, ny)
+        ax, ay, bx, by = self.a[:, 0], self.a[:, 1], self.b[:, 0], self.b[:, 1]
+        i0 = np.floor((np.minimum(ax, bx) - r - lo[0]) / c).astype(np.int64)
+        i1 = np.floor((np.maximum(ax, bx) + r - lo[0]) / c).astype(np.int64)
+        i0, i1 = np.clip(i0, 0, nx - 1), np.clip(i1, 0, nx - 1)
+        ncol = i1 - i0 + 1
+        s = np.repeat(np.arange(S), ncol)
+        col = i0[s] + _runs(ncol)
+        # The part of segment s whose X is within r of the column's strip.
+        x0 = lo[0] + col * c - r
+        x1 = x0 + c + 2 * r
+        dx, dy = (bx - ax)[s], (by - ay)[s]
+        flat = np.abs(dx) < 1e-12
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ta = np.where(flat, 0.0, (x0 - ax[s]) / dx)
+            tb = np.where(flat, 1.0, (x1 - ax[s]) / dx)
+        t0 = np.clip(np.minimum(ta, tb), 0.0, 1.0)
+        t1 = np.clip(np.maximum(ta, tb), 0.0, 1.0)
+        y0, y1 = ay[s] + dy * t0, ay[s] + dy * t1
+        j0 = np.floor((np.minimum(y0, y1) - r - lo[1]) / c).astype(np.int64)
+        j1 = np.floor((np.maximum(y0, y1) + r - lo[1]) / c).astype(np.int64)
+        j0, j1 = np.clip(j0, 0, ny - 1), np.clip(j1, 0, ny - 1)
+        nrow = j1 - j0 + 1
+        k = np.repeat(col * ny + j0, nrow) + _runs(nrow)
+        seg = np.repeat(s, nrow)
+        # Stable: within a cell, segments stay in ascending order.
+        o = np.argsort(k, kind="stable")
+        self.seg = seg[o]
+        self.starts = np.concatenate([[0], np.cumsum(np.bincount(k, minlength=nx * ny))])
+
+    def candidates(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(query index, segment index) of every segment registered in each query's cell:
+        a superset of the pairs within the radius, each once, sorted by query then segment."""
+        q = np.asarray(q, float).reshape(-1, 2)
+        if len(self.seg) == 0 or len(q) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        ij = np.floor((q - self.origin) / self.cell).astype(np.int64)
+        ok = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < self.shape[0]) & (ij[:, 1] < self.shape[1])
+        qidx = np.nonzero(ok)[0]
+        key = ij[qidx, 0] * self.shape[1] + ij[qidx, 1]
+        lo = self.starts[key]
+        cnt = self.starts[key + 1] - lo
+        qi = np.repeat(qidx, cnt)
+        si = self.seg[np.repeat(lo - np.cumsum(cnt) + cnt, cnt) + np.arange(int(cnt.sum()))]
+        return qi, si
+
+    def closest(self, q: np.ndarray, radius: float | None = None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every (query, segment) pair whose XY distance is <= radius (<= the grid's): query
+        index, segment index, distance and the parameter t in [0, 1] of the segment's closest
+        point, sorted by query then segment."""
+        r = self.radius if radius is None else float(radius)
+        q = np.asarray(q, float).reshape(-1, 2)
+        qi, si = self.candidates(q)
+        if len(qi) == 0:
+            return qi, si, np.zeros(0), np.zeros(0)
+        a = self.a[si]
+        ab = self.b[si] - a
+        l2 = np.einsum("ij,ij->i", ab, ab)
+        qq = q[qi]
+        t = np.where(l2 > 1e-18, np.einsum("ij,ij->i", qq - a, ab) / np.maximum(l2, 1e-18), 0.0)
+        t = np.clip(t, 0.0, 1.0)
+        dv = qq - (a + ab * t[:, None])
+        d = np.sqrt(np.einsum("ij,ij->i", dv, dv))
+        ok = d <= r
+        return qi[ok], si[ok], d[ok], t[ok]

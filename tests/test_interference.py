@@ -7,10 +7,13 @@ import math
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from sublayer.core.antialias import Params
 from sublayer.core.gcode import parse
-from sublayer.core.interference import check_program, eps, surface_height
+from sublayer.core.interference import check_program, closest_pairs, eps, surface_height
+from sublayer.core.spatial import SegmentGrid
 from sublayer.daemon.cli import main
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -87,3 +90,41 @@ def test_sublayer_check_reports_and_fails_on_request(tmp_path, capsys):
     r = json.loads(capsys.readouterr().out)
     assert r["ploughs"] == 0 and r["tolerance"] == 0.5
     assert main(["check", str(tmp_path / "missing.gcode")]) == 2
+
+
+def _brute_pairs(q, a, b, r):
+    """Every (query, segment) pair within r, by testing them all."""
+    import numpy as np
+    ab = b - a
+    out = []
+    for i, p in enumerate(q):
+        l2 = (ab ** 2).sum(axis=1)
+        t = np.clip(np.where(l2 > 1e-18, ((p - a) * ab).sum(axis=1) / np.maximum(l2, 1e-18), 0.0), 0, 1)
+        d = np.linalg.norm(p - (a + ab * t[:, None]), axis=1)
+        out.extend((i, j, d[j], t[j]) for j in np.nonzero(d <= r)[0])
+    return out
+
+
+_coord = st.floats(-20, 20, allow_nan=False, width=32)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(_coord, _coord, _coord, _coord), min_size=1, max_size=30),
+       st.lists(st.tuples(_coord, _coord), min_size=1, max_size=40),
+       st.floats(0.05, 6.0), st.sampled_from([None, 0.1, 0.7, 3.0]))
+def test_segment_grid_finds_exactly_the_pairs_within_reach(segs, pts, r, cell):
+    """The grid's pairs are the brute-force ones (each once, sorted by query then segment),
+    whatever its cell size; long, short, degenerate and axis-parallel segments alike."""
+    import numpy as np
+    s = np.asarray(segs, float)
+    a, b, q = s[:, :2], s[:, 2:], np.asarray(pts, float)
+    b[::4] = a[::4]                          # some zero-length segments
+    b[1::5, 0] = a[1::5, 0]                  # some vertical ones
+    qi, si, d, t = SegmentGrid(a, b, r, cell=cell).closest(q)
+    want = _brute_pairs(q, a, b, r)
+    assert list(zip(qi.tolist(), si.tolist())) == [(i, j) for i, j, _, _ in want]
+    if want:
+        assert np.allclose(d, [x[2] for x in want]) and np.allclose(t, [x[3] for x in want])
+    # The checker's entry point gives the same.
+    q2, s2, _, _ = closest_pairs(q, a, b, r)
+    assert np.array_equal(q2, qi) and np.array_equal(s2, si)
