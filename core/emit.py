@@ -67,13 +67,6 @@ def in_place_plan(ps: PathSet, a: int, b: int) -> Plan:
     return Plan(items)
 
 
-def lift_heights(ps: PathSet, starts: np.ndarray, ends: np.ndarray, params: Params) -> np.ndarray:
-    """For travels starts[i] -> ends[i] (XY), the lowest safe nozzle Z over the layer's raised
-    beads, cone included (-inf where none is within reach)."""
-    beads = travel_mod.Beads.from_paths(ps.xyz, ps.off, ps.delta, np.zeros(len(ps), np.int64), params)
-    return beads.need(starts, ends, 1)
-
-
 _XY_BOTH = re.compile(r"X.*Y|Y.*X")
 
 
@@ -187,7 +180,7 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
         else:
             need = beads.need(np.array([xy]), np.array([xyz_to[:2]]), pos)[0]
         text, f_after = travel_mod.travel_lines((xy[0], xy[1], z), xyz_to, need, rel_at(cur["line"]),
-                                                e, travel_mod.infer(program), f)
+                                                e, travel_mod.infer(program), f, layer_z, params.clearance)
         for t in text:
             emit(t)
         settle(cur["line"], xyz_to[2], e, f_after, (xyz_to[0], xyz_to[1]))
@@ -221,7 +214,7 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
                     else:
                         target = z_before
                         if need is not None:
-                            target = max(target, need)
+                            target = travel_mod.lift_to(z_before, need, params.clearance)
                         if st.z is not None:
                             target = max(target, z_before)
                         cz = z_before if st.z is None else st.z

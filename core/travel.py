@@ -113,8 +113,8 @@ class Beads:
         return cls(pts, top, pos, params, float(delta.max()) if len(delta) else 0.0)
 
     def need(self, starts: np.ndarray, ends: np.ndarray, before: np.ndarray | int) -> np.ndarray:
-        """Lowest safe tip Z for travels starts[i] -> ends[i] over the beads printed before
-        plan position before[i] (-inf where none is in reach); clearance included."""
+        """Lowest tip Z at which travels starts[i] -> ends[i] touch none of the beads printed
+        before plan position before[i] (-inf where none is in reach); no clearance added."""
         out = np.full(len(starts), -np.inf)
         if self.grid is None or len(starts) == 0:
             return out
@@ -129,15 +129,31 @@ class Beads:
         p = self.params
         z = self.top[bi] - surface_height(d, p.w, p.tau, p.alpha_deg)
         np.maximum.at(out, seg[qi], z)
-        return out + p.clearance
+        return out
+
+
+# A travel may pass this close (mm) above what it must clear without being lifted: far below
+# the checker's tolerance, and it saves two slow Z moves per short hop.
+SKIM = 0.005
+
+
+def lift_to(base_z: float, need_z: float, clearance: float) -> float:
+    """Tip Z for a travel that would run at base_z: unchanged when nothing in reach is higher
+    (within SKIM), else the clearance above what is."""
+    if not np.isfinite(need_z) or need_z <= base_z + SKIM:
+        return base_z
+    return max(base_z, need_z + clearance)
 
 
 def travel_lines(src_xyz: tuple, dst_xyz: tuple, need_z: float, rel_e: bool, e_abs: float | None,
-                 r: Retraction, cur_f: float) -> tuple[list[str], float]:
-    """G-code for a travel from src_xyz to dst_xyz (tip Z), lifted to at least need_z, with a
-    retraction around it when the file would retract for that distance. Returns the lines and
-    the feed rate in force after them. In absolute E mode e_abs is the printer's E count, which
-    the travel leaves unchanged (retract and unretract cancel)."""
+                 r: Retraction, cur_f: float, floor_z: float = -math.inf,
+                 clearance: float = 0.0) -> tuple[list[str], float]:
+    """G-code for a travel from src_xyz to dst_xyz (tip Z) that clears need_z (Beads.need) by
+    `clearance` when it must rise at all, never runs below floor_z (the layer's flat beads), and
+    is retracted when the file would retract for that distance. A travel with nothing to clear
+    is one straight move, Z included: Z-only moves are the slowest a printer makes. Returns
+    the lines and the feed rate in force after them. In absolute E mode e_abs is the printer's
+    E count, which the travel leaves unchanged (retract and unretract cancel)."""
     out: list[str] = []
     dist = math.hypot(dst_xyz[0] - src_xyz[0], dst_xyz[1] - src_xyz[1])
     f = cur_f
@@ -145,14 +161,24 @@ def travel_lines(src_xyz: tuple, dst_xyz: tuple, need_z: float, rel_e: bool, e_a
     if retract:
         f = _e_move(out, r.firmware, "G10", rel_e, -r.length, e_abs - r.length, r.speed, f)
     z = src_xyz[2]
-    up = max(z, need_z if np.isfinite(need_z) else -np.inf, dst_xyz[2])
-    if retract and r.hop > 0:
-        up = max(up, z + r.hop)
+    lo0, lo1 = max(z, floor_z), max(dst_xyz[2], floor_z)
+    hop = retract and r.hop > 0
+    straight = not hop and dist > 1e-6 and lift_to(min(lo0, lo1), need_z, clearance) <= min(lo0, lo1)
+    if straight:
+        up = lo0
+    else:
+        up = lift_to(max(lo0, lo1), need_z, clearance)
+        if hop:
+            up = max(up, z + r.hop)
     if up > z + 5e-4:
         out.append(f"G1 Z{fmt(up, 3)}")
         z = up
     if dist > 1e-6:
-        out.append(f"G1 X{fmt(dst_xyz[0], 3)} Y{fmt(dst_xyz[1], 3)} F{fmt(r.travel_f, 1)}")
+        zw = ""
+        if straight and abs(lo1 - z) > 5e-4:
+            zw = f" Z{fmt(lo1, 3)}"
+            z = lo1
+        out.append(f"G1 X{fmt(dst_xyz[0], 3)} Y{fmt(dst_xyz[1], 3)}{zw} F{fmt(r.travel_f, 1)}")
         f = r.travel_f
     if abs(z - dst_xyz[2]) > 5e-4:
         out.append(f"G1 Z{fmt(dst_xyz[2], 3)}")
