@@ -109,7 +109,8 @@ def _samples(a: np.ndarray, b: np.ndarray, step: float) -> tuple[np.ndarray, np.
 
 def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarray, w: float,
                 tau: float, alpha_deg: float, tol: float, chunk: int = 256, lookback: int = 20000, detail: bool = False,
-                drags: bool = True, linear: list | None = None) -> dict:
+                drags: bool = True, linear: list | None = None, query: np.ndarray | None = None,
+                rise: float | None = None) -> dict:
     """Ploughs and drags of moves p0[i] -> p1[i] ((n,3), rows in print order).
 
     Queries are processed in chunks of consecutive samples; each chunk is compared with the
@@ -118,7 +119,10 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
     extrusion moves before a chunk are looked at: layers go up, so older beads are lower.
     drags=False skips the travel samples (travels then only separate strands). A `linear`
     list receives, per chunk, every extrusion pair compared: (query row, bead row, bead
-    parameter, query parameter, distance).
+    parameter, query parameter, distance, query sample). `query` (mask over rows) limits the
+    extrusion samples looked at (every extrusion row stays a bead). `rise` fixes the largest
+    bead-over-tip height the reach allows for (default: each chunk's own), for a caller that
+    will change heights and needs every pair that could ever matter.
     With detail=True the result also lists every violation as (query row, bead row, depth), and
     in `ploughs_t`/`drags_t` where on its move each one's sample is.
     """
@@ -140,7 +144,8 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
     prev_seg = np.where(np.concatenate([[False], joined[:-1]]), idx - 1, -1)
     own_window = eps(w, tau, alpha_deg, 0.0)
     cot = 1.0 / math.tan(math.radians(alpha_deg))
-    passes = (("ext", ei), ("travel", np.nonzero(trav)[0])) if drags else (("ext", ei),)
+    qe = ei if query is None else ei[np.asarray(query, bool)[ei]]
+    passes = (("ext", qe), ("travel", np.nonzero(trav)[0])) if drags else (("ext", qe),)
     for name, rows in passes:
         key = "ploughs" if name == "ext" else "drags"
         if len(rows) == 0:
@@ -175,8 +180,8 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
             cand = np.union1d(cand, nb)
             cq = q[c0:c1]
             cl = line_of[c0:c1]
-            rise = min(float(btop[cand].max() - zmin), 2.0)
-            reach = (tau + w) / 2.0 + rise * cot + 1e-6
+            up = min(float(btop[cand].max() - zmin), 2.0) if rise is None else rise
+            reach = (tau + w) / 2.0 + up * cot + 1e-6
             # Beads whose box is beyond reach of the chunk's box have no pairs: leave them out
             # before the grid is built (the lookback holds thousands of rows).
             qlo = cq[:, :2].min(axis=0) - reach
@@ -213,7 +218,7 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
                 mine = np.abs(u - tq[c0 + qi[qe]]) <= 0.5 / n_on + 1e-9
                 if name == "ext":
                     # The foot must be this strand's nearest point, not a clamped joint.
-                    qr = row_of[c0 + qi[qe]]
+                    qr = np.searchsorted(ei, r)          # the query's own segment, as a bead
                     mine &= ~((u >= 1 - 1e-9) & (next_seg[qr] >= 0)) & ~((u <= 1e-9) & (prev_seg[qr] >= 0))
                 d[qe] = np.linalg.norm(a[:, :2] + ab * u[:, None] - qpt, axis=1)
                 zt[qe] = a[:, 2] + (b[:, 2] - a[:, 2]) * u
@@ -226,7 +231,7 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
             if linear is not None and name == "ext":
                 # Every pair as it depends on heights: depth = zb(ts) - zt(uq) - surface(d),
                 # both linear in the two ends' Z (for a lift that iterates without replaying).
-                linear.append((rows[row_of[c0 + qi]], ei[si], ts, uq, d))
+                linear.append((rows[row_of[c0 + qi]], ei[si], ts, uq, d, c0 + qi))
             if detail:
                 badp = depth > tol
                 res.setdefault(f"{key}_pairs", []).extend(zip(rows[row_of[c0 + qi[badp]]].tolist(),

@@ -94,45 +94,62 @@ def near_rows(p0: np.ndarray, p1: np.ndarray, mine: np.ndarray, r: float) -> np.
 
 
 def _settle(program: Program, items: list, paths: PathSet, params: Params, tol: float, top: float,
-            reach: float, lifted: np.ndarray, iterations: int = 400) -> None:
+            reach: float, lifted: np.ndarray, iterations: int = 400) -> int | None:
     """The cascade of lifts in one replay: every pair the checker compares is kept with how
     its depth depends on the heights (linear in the Z of its two segments' ends), and the lift
     iterates on those alone until nothing ploughs. A lifted bead makes its later neighbours
-    plough in turn, so a replay per step would take one per line of a zigzag."""
+    plough in turn, so a replay per step would take one per line of a zigzag.
+
+    The pairs are taken with the reach of the largest rise any lift could make (beads never go
+    above `top`, tips never below where they are), so they are every pair that can ever plough
+    and the result needs no replay to verify: returns the samples still ploughing (a source
+    line's tip, or a vertex already at the top), or None when the iterations ran out."""
     p0, p1, ext, trav, vtx = layer_moves(program, items, paths)
-    far = ~near_rows(p0, p1, vtx >= 0, reach)
+    mine = vtx >= 0
+    far = ~near_rows(p0, p1, mine, reach)
+    ext = ext & ~far
+    if not (ext & mine).any():
+        return 0
+    # Tips printed before the first piece have only source lines before them (flat, at the
+    # layer's Z): they never plough, whatever is lifted.
+    query = np.arange(len(vtx)) >= int(np.argmax(mine))
+    zq = np.minimum(p0[ext & query, 2], p1[ext & query, 2])
+    rise = float(np.clip(max(top, float(np.maximum(p0[ext, 2], p1[ext, 2]).max())) - zq.min(), 0.0, 2.0))
     lin: list = []
-    check_moves(p0, p1, ext & ~far, trav | (far & ext), params.w, params.tau, params.alpha_deg, -1.0,
-                drags=False, linear=lin)
+    check_moves(p0, p1, ext, trav | (far & ext), params.w, params.tau, params.alpha_deg, -1.0,
+                drags=False, linear=lin, query=query, rise=rise)
     if not lin:
-        return
-    qr, br, ts, uq, d = (np.concatenate(x) for x in zip(*lin))
+        return 0
+    qr, br, ts, uq, d, sample = (np.concatenate(x) for x in zip(*lin))
+    if len(qr) == 0:
+        return 0
     vq, vb = vtx[qr], vtx[br]
     fix = vq >= 0
-    qr, br, ts, uq, d, vq, vb = qr[fix], br[fix], ts[fix], uq[fix], d[fix], vq[fix], vb[fix]
-    if len(qr) == 0:
-        return
     surf = surface_height(d, params.w, params.tau, params.alpha_deg)
-    src = vb < 0
+    src_b, src_q = vb < 0, vq < 0
     zb_src = p0[br, 2] + (p1[br, 2] - p0[br, 2]) * ts
+    zq_src = p0[qr, 2] + (p1[qr, 2] - p0[qr, 2]) * uq
     vb0, vb1 = np.maximum(vb - 1, 0), np.maximum(vb, 0)
+    vq0, vq1 = np.maximum(vq - 1, 0), np.maximum(vq, 0)
     z = paths.xyz[:, 2]
     for _ in range(iterations):
-        zb = np.where(src, zb_src, z[vb0] + (z[vb1] - z[vb0]) * ts)
-        depth = zb - (z[vq - 1] + (z[vq] - z[vq - 1]) * uq) - surf
+        zb = np.where(src_b, zb_src, z[vb0] + (z[vb1] - z[vb0]) * ts)
+        zt = np.where(src_q, zq_src, z[vq0] + (z[vq1] - z[vq0]) * uq)
+        depth = zb - zt - surf
         bad = depth > tol - _MARGIN
-        if not bad.any():
-            break
-        need = depth[bad] - tol + 2 * _MARGIN
+        mend = bad & fix
         up = np.zeros(len(z))
-        np.maximum.at(up, vq[bad], need)
-        np.maximum.at(up, vq[bad] - 1, need)
-        up = np.minimum(up, np.maximum(0.0, top - z))
+        if mend.any():
+            need = depth[mend] - tol + 2 * _MARGIN
+            np.maximum.at(up, vq[mend], need)
+            np.maximum.at(up, vq[mend] - 1, need)
+            up = np.minimum(up, np.maximum(0.0, top - z))
         if not (up > 1e-9).any():
-            break
+            return int(len(np.unique(sample[bad])))
         z += up
         paths.delta += up
         lifted |= up > 1e-9
+    return None
 
 
 def lift_ploughs(program: Program, items: list, paths: PathSet, params: Params, tol: float,
@@ -150,7 +167,10 @@ def lift_ploughs(program: Program, items: list, paths: PathSet, params: Params, 
     # strand ends made by dropping far lines never matter.
     reach = eps(params.w, params.tau, params.alpha_deg, 2 * paths.h) + 2 * params.w
     lifted = np.zeros(len(paths.xyz), bool)
-    _settle(program, items, paths, params, tol, top, reach, lifted)
+    left = _settle(program, items, paths, params, tol, top, reach, lifted)
+    if left is not None:
+        rounds = 0
+        out["ploughs_left"] = left
     changed = None
     for r in range(rounds):
         p0, p1, ext, trav, vtx = layer_moves(program, items, paths)
