@@ -17,7 +17,8 @@ antialias:
   resample: 1.0         # fraction of w, maximum segment length after resampling
   merge_tolerance: 0.005  # mm, resampled points collinear in 3D within this are merged back
   min_feedrate: 13      # mm/s, F_min where height changes fastest (paper: 13 mm/s)
-  overlap_reduction: true # reduce flow where a raised path overlaps the layer above (paper 3.3)
+  overlap_reduction: true # reduce flow where a raised path overlaps the layer above (paper 3.3), down to min_thickness_w
+  hold_covered: true    # a top-surface path stays at the slab's top where the surface rises above the slab (under the next layer) instead of dropping back to the layer's Z as in the paper: no cut per top-skin line at the crest
   roles:                # extrusion roles that are anti-aliased, by the slicer's ;TYPE: label
     exclude: [skirt, brim, support, bridge, custom, wipe]  # roles left flat (substring of the label); a file without labels is anti-aliased everywhere but its first layer
   travel_clearance: 0.2 # mm, clearance above the highest raised bead when a travel is lifted

@@ -32,6 +32,7 @@ class Params:
     exclude_roles: tuple = ("skirt", "brim", "support", "bridge", "custom", "wipe")
     clearance: float = 0.2         # mm, travel lift clearance over raised beads
     top_nz: float = 0.05           # a hit counts as top-facing above this normal z
+    hold: bool = True              # covered run of a top-surface path held at the slab's top
 
     @classmethod
     def from_config(cls, cfg: dict) -> "Params":
@@ -42,7 +43,7 @@ class Params:
                    resample=a["resample"], merge_tol=a["merge_tolerance"],
                    f_min=a["min_feedrate"] * 60.0, overlap=a["overlap_reduction"],
                    exclude_roles=tuple(r.lower() for r in a["roles"]["exclude"]),
-                   clearance=a["travel_clearance"])
+                   clearance=a["travel_clearance"], hold=a["hold_covered"])
 
     def delta_bounds(self, h: float) -> tuple[float, float]:
         """Allowed vertical displacement: within the slab [s-h, s] and the thickness bounds."""
@@ -86,6 +87,27 @@ def empty(z: float, h: float) -> PathSet:
                    np.zeros(0), np.zeros(0), np.zeros(0, bool), [], {"vertices": 0, "displaced": 0,
                                                                       "max_delta": 0.0, "paths": 0,
                                                                       "touched": 0})
+
+
+def _hold_covered(xyz: np.ndarray, off: np.ndarray, top: np.ndarray, delta: np.ndarray, caster,
+                  z: float, hi: float, h: float, top_nz: float) -> np.ndarray:
+    """Vertices of a top-surface path (one with a vertex on the surface) whose surface is above
+    the slab, within the next layer's reach, are held at the slab's top instead of dropping
+    back to the layer's Z (the paper leaves them). The next layer covers them and is thinner
+    there (overlap reduction), so the material is the same; but a path that rises to the slab's
+    top and stays there has heights that never fall across the crest, and neighbouring lines of
+    a top skin can then be printed in order without cutting each of them where the drop was."""
+    path_of_v = np.repeat(np.arange(len(off) - 1), np.diff(off))
+    on_top = np.zeros(len(off) - 1, bool)
+    on_top[path_of_v[top]] = True
+    cand = np.nonzero(on_top[path_of_v] & ~top)[0]
+    if len(cand) == 0:
+        return delta
+    dz, nz, hit = caster.nearest(xyz[cand, :2], np.full(len(cand), z), hi, hi + h)
+    above = hit & (nz > top_nz)
+    out = delta.copy()
+    out[cand[above]] = hi
+    return out
 
 
 def candidate_moves(program: Program, a: int, b: int, exclude_roles: tuple) -> np.ndarray:
@@ -151,14 +173,17 @@ def displace(program: Program, a: int, b: int, z: float, h: float, caster, param
     delta = np.where(top, np.nan_to_num(dz), 0.0)
     delta = np.clip(delta, lo, hi)
     delta[np.abs(delta) < 1e-6] = 0.0
+    if params.hold:
+        delta = _hold_covered(xyz, off, top, delta, caster, z, hi, h, params.top_nz)
 
     # Thickness below: a raised bead of the previous layer makes this one thinner.
     raised_below = np.zeros(nv)
     if params.overlap and below is not None and len(below):
         raised_below = np.maximum(0.0, below.max_within(xyz[:, :2], params.w / 2, default=0.0))
-    thick = h + delta - raised_below
-    t_lo = max(params.t_min_h * h, params.t_min_w * params.w)
-    thick = np.maximum(thick, t_lo)
+    # The layer's own bounds hold h + delta to [h/2, 3h/2] already; what a raised bead below
+    # takes away is taken away (paper, 3.3: the flow drops by the overlap), down to the
+    # physical minimum: flooring it at h/2 would push material into a gap that is not there.
+    thick = np.maximum(h + delta - raised_below, params.t_min_w * params.w)
 
     # Per piece (vertex v > path start): extrusion and feed from its two ends.
     e_out = np.zeros(nv)
@@ -170,6 +195,7 @@ def displace(program: Program, a: int, b: int, z: float, h: float, caster, param
     e_out[pv] = program.de[idx[seg]] * frac * scale
     f_ini = program.f[idx[seg]]
     ddelta = np.abs(delta[pv] - delta[pv - 1]) / h
+    ddelta[ddelta < 1e-6] = 0.0       # ray-cast noise along a level line is no height change
     f_mod = f_ini + np.minimum(ddelta, 1.0) * (params.f_min - f_ini)
     f_out[pv] = np.where(params.f_min < f_ini, f_mod, f_ini)
     xyz[:, 2] = z + delta

@@ -164,7 +164,11 @@ def test_vertices_land_on_the_surface():
 def test_line_count_stays_near_input():
     text, zs = layered_job(0.6, True, 1.0, False)   # lines across the slope
     prog, lay, out, stats = run(text, Params())
-    assert stats["lines_out"] < 1.6 * stats["lines_in"]
+    # Resampling every w would make ~7x; merging back leaves the vertices where the height
+    # bends: the slab's edges and, held, where the covered run ends (one more per line).
+    assert stats["lines_out"] < 2.0 * stats["lines_in"]
+    _, _, _, paper = run(text, Params(hold=False))
+    assert paper["lines_out"] < 1.6 * paper["lines_in"]
 
 
 def test_feed_slows_where_height_changes():
@@ -181,3 +185,70 @@ def test_feed_slows_where_height_changes():
         f = ps.f[pv]
         assert (f[dd > 1e-3] < 1800).all() and (f[dd < 1e-9] == 1800).all()
         assert (f >= 780 - 1e-6).all()
+
+
+# ---- the covered run of a top-surface path, and the overlap with the layer below ----------
+
+def _one_path_layer(path: np.ndarray, z: float = 2.6, h: float = 0.6):
+    """A two-layer program whose second layer (at z) prints `path`; its lines and layer."""
+    prog = gcode.parse(layer_program([[np.array([[0.5, 0.5], [1.5, 0.5]])], [path]], [z - h, z]))
+    lay = layers.split(prog)
+    return prog, int(lay.start[1]), int(lay.stop[1]), float(lay.z[1]), float(lay.h[1])
+
+
+def test_a_top_surface_path_holds_the_slab_top_where_the_surface_rises_above_it():
+    # Layer at z 2.6, h 0.6 on the 10 degree wedge (top 2 + x tan 10): the surface is inside the
+    # slab [2.3, 2.9] for x in [1.7, 5.1], above it but within the next layer for x in (5.1, 8.5].
+    path = np.array([[0.5, 5.0], [11.5, 5.0]])
+    prog, a, b, z, h = _one_path_layer(path)
+    lo, hi = Params().delta_bounds(h)
+    held = antialias.displace(prog, a, b, z, h, CASTER, Params(hold=True))
+    paper = antialias.displace(prog, a, b, z, h, CASTER, Params(hold=False))
+    for ps in (held, paper):
+        x, d = ps.xyz[:, 0], ps.delta
+        on = (x > 1.8) & (x < 5.0)
+        assert np.allclose(ps.xyz[on, 2], wedge_top(x[on]), atol=2e-3)
+    xh, dh = held.xyz[:, 0], held.delta
+    xp, dp = paper.xyz[:, 0], paper.delta
+    covered_h = (xh > 5.2) & (xh < 8.4)
+    covered_p = (xp > 5.2) & (xp < 8.4)
+    assert covered_h.any() and np.allclose(dh[covered_h], hi)
+    assert covered_p.any() and np.allclose(dp[covered_p], 0.0)
+    # Held, the heights never fall from the slab's low edge to the end of the covered run.
+    run = (xh >= 1.8) & (xh <= 8.4)
+    assert (np.diff(dh[run]) >= -1e-9).all()
+    # Beyond the next layer's reach the path is interior: back at the layer's Z in both.
+    assert np.allclose(dh[xh > 8.7], 0.0)
+
+
+def test_a_path_that_never_meets_the_surface_is_not_held():
+    path = np.array([[5.6, 3.0], [8.0, 3.0], [8.0, 6.0], [5.6, 6.0]])   # covered everywhere
+    prog, a, b, z, h = _one_path_layer(path)
+    ps = antialias.displace(prog, a, b, z, h, CASTER, Params(hold=True))
+    assert not ps.touched.any() and np.allclose(ps.delta, 0.0)
+
+
+class _Flat:
+    """A surface at a constant offset from every vertex: each vertex moves by exactly dz."""
+
+    def __init__(self, dz: float):
+        self.dz = dz
+
+    def nearest(self, xy, z, lo, hi):
+        ok = np.full(len(xy), lo <= self.dz <= hi)
+        return np.where(ok, self.dz, np.nan), np.where(ok, 1.0, np.nan), ok
+
+
+@pytest.mark.parametrize("raised, delta", [(0.28, -0.23), (0.28, 0.0), (0.1, -0.2), (0.0, -0.25)])
+def test_a_raised_bead_below_takes_its_overlap_off_the_flow(raised, delta):
+    from sublayer.core.spatial import PointGrid
+    path = np.array([[2.0, 2.0], [6.0, 2.0]])
+    prog, a, b, z, h = _one_path_layer(path)
+    params = Params(hold=False, resample=0.5)
+    below = PointGrid(np.array([[x, 2.0] for x in np.arange(1.0, 7.01, 0.2)]),
+                      np.full(31, raised), params.w / 2)
+    ps = antialias.displace(prog, a, b, z, h, _Flat(delta), params, below)
+    flat = antialias.displace(prog, a, b, z, h, _Flat(0.0), params, None)
+    thick = max(h + delta - raised, params.t_min_w * params.w)
+    # The same path laid flat on a flat layer gets h's worth: the ratio is the thickness's.
+    assert ps.e.sum() == pytest.approx(flat.e.sum() * thick / h, rel=1e-6)
