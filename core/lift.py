@@ -132,24 +132,49 @@ def _settle(program: Program, items: list, paths: PathSet, params: Params, tol: 
     vb0, vb1 = np.maximum(vb - 1, 0), np.maximum(vb, 0)
     vq0, vq1 = np.maximum(vq - 1, 0), np.maximum(vq, 0)
     z = paths.xyz[:, 2]
+
+    def depth_of(k: np.ndarray) -> np.ndarray:
+        zb = np.where(src_b[k], zb_src[k], z[vb0[k]] + (z[vb1[k]] - z[vb0[k]]) * ts[k])
+        zt = np.where(src_q[k], zq_src[k], z[vq0[k]] + (z[vq1[k]] - z[vq0[k]]) * uq[k])
+        return zb - zt - surf[k]
+
+    # Pairs by the vertices their bead depends on, for the worklist below.
+    pair_of_v = np.concatenate([np.nonzero(~src_b)[0]] * 2)
+    v_of = np.concatenate([vb0[~src_b], vb1[~src_b]])
+    o = np.argsort(v_of, kind="stable")
+    pair_of_v, v_start = pair_of_v[o], np.searchsorted(v_of[o], np.arange(len(z) + 1))
+    active = np.nonzero(fix)[0]
     for _ in range(iterations):
-        zb = np.where(src_b, zb_src, z[vb0] + (z[vb1] - z[vb0]) * ts)
-        zt = np.where(src_q, zq_src, z[vq0] + (z[vq1] - z[vq0]) * uq)
-        depth = zb - zt - surf
-        bad = depth > tol - _MARGIN
-        mend = bad & fix
+        # Only a lifted bead deepens a pair (a lifted tip makes it shallower): after the first
+        # pass, only the pairs on the beads just lifted can plough anew.
+        if len(active) == 0:
+            break
+        depth = depth_of(active)
+        mend = active[depth > tol - _MARGIN]
         up = np.zeros(len(z))
-        if mend.any():
-            need = depth[mend] - tol + 2 * _MARGIN
-            np.maximum.at(up, vq[mend], need)
-            np.maximum.at(up, vq[mend] - 1, need)
-            up = np.minimum(up, np.maximum(0.0, top - z))
-        if not (up > 1e-9).any():
-            return int(len(np.unique(sample[bad])))
+        if len(mend) == 0:
+            break
+        need = depth[depth > tol - _MARGIN] - tol + 2 * _MARGIN
+        np.maximum.at(up, vq[mend], need)
+        np.maximum.at(up, vq[mend] - 1, need)
+        up = np.minimum(up, np.maximum(0.0, top - z))
+        moved = np.nonzero(up > 1e-9)[0]
+        if len(moved) == 0:
+            break
         z += up
         paths.delta += up
-        lifted |= up > 1e-9
-    return None
+        lifted[moved] = True
+        lo, hi = v_start[moved], v_start[moved + 1]
+        n = hi - lo
+        # The pairs just mended stay in the list: where a tip's vertex is held at the top, the
+        # other keeps rising until the pair is mended.
+        active = np.unique(np.concatenate([pair_of_v[np.repeat(lo - np.cumsum(n) + n, n) + np.arange(int(n.sum()))],
+                                           mend]))
+        active = active[fix[active]]
+    else:
+        return None
+    bad = depth_of(np.arange(len(qr))) > tol - _MARGIN
+    return int(len(np.unique(sample[bad])))
 
 
 def lift_ploughs(program: Program, items: list, paths: PathSet, params: Params, tol: float,

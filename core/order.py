@@ -92,7 +92,8 @@ def _turn(ps: PathSet) -> np.ndarray:
 
 
 def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float, own: float, step: float,
-                       ident: np.ndarray | None = None, arc: np.ndarray | None = None, sample: float = 0.0):
+                       ident: np.ndarray | None = None, arc: np.ndarray | None = None, sample: float = 0.0,
+                       keys: tuple[np.ndarray, np.ndarray] | None = None):
     """Pairs (position, segment start vertex, dz, distance) of the samples of `paths` (every
     vertex and every segment's mid-point; a position is a vertex index, +0.5 for a mid-point)
     against the segments of `paths` within e, at the segment's nearest point (local minima of
@@ -100,7 +101,9 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     the sample's, less the nozzle surface's height at that distance (interference.
     surface_height): |dz| > 0 only where printing in the wrong order would plough. Pairs within
     `own` arc length on the same path are one bead, not neighbours; `ident`/`arc` (per vertex)
-    say which original path and where on it a vertex was, when ps holds pieces of paths."""
+    say which original path and where on it a vertex was, when ps holds pieces of paths.
+    keys = (as a sample, as a neighbour), one per path of ps: a sample is not paired with a
+    path whose neighbour key equals its own sample key (pairs the caller would drop)."""
     off = ps.off
     counts = np.diff(off)[paths]
     z = np.zeros(0, np.int64)
@@ -121,7 +124,11 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     fr = (kk + 0.5) / nin[rep]
     pos = np.concatenate([verts.astype(float), segs[rep] + fr])
     qxyz = np.vstack([xyz[verts], xyz[segs[rep]] + (xyz[segs[rep] + 1] - xyz[segs[rep]]) * fr[:, None]])
-    qi, si, d, t = interference.closest_pairs(qxyz[:, :2], xyz[segs, :2], xyz[segs + 1, :2], e, step)
+    skip = None
+    if keys is not None:
+        skip = (np.asarray(keys[0])[path_of_v[np.concatenate([verts, segs[rep]])]],
+                np.asarray(keys[1])[path_of_v[segs]])
+    qi, si, d, t = interference.closest_pairs(qxyz[:, :2], xyz[segs, :2], xyz[segs + 1, :2], e, step, skip)
     nxt = np.searchsorted(segs, segs + 1)
     nxt_ok = (nxt < len(segs)) & (segs[np.minimum(nxt, len(segs) - 1)] == segs + 1)
     prv = np.searchsorted(segs, segs - 1)
@@ -161,16 +168,20 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
 
 def split_paths(ps: PathSet, paths: np.ndarray, params: Params, band: float,
                 ident: np.ndarray | None = None, arc: np.ndarray | None = None,
-                key: np.ndarray | None = None) -> np.ndarray:
+                key: np.ndarray | None = None, n_cut: int | None = None) -> np.ndarray:
     """Cut positions (fractional vertex indices of ps, strictly inside a path) that remove the
     height-order flips of `paths` against their neighbours and their self-ploughing.
 
     A flip is looked for against each neighbouring original path (`key`, per vertex of ps),
     not against its pieces: a path lower than one piece of a neighbour and higher than another
-    piece of it would otherwise close a cycle through the neighbour's own order."""
+    piece of it would otherwise close a cycle through the neighbour's own order.
+
+    Paths from index n_cut on are fixed neighbours (untouched: flat at the layer's Z), never
+    cut: a pair of two of them can say nothing and is not computed."""
     e = interference.eps(params.w, params.tau, params.alpha_deg, ps.h)
     own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
-    v, g, dz, d, t = interference_pairs(ps, paths, params, e, own, e / 2, ident, arc)
+    v, g, dz, d, t = interference_pairs(ps, paths, params, e, own, e / 2, ident, arc,
+                                        keys=_fixed_keys(len(ps), n_cut))
     off = ps.off
     path_of_v = np.repeat(np.arange(len(ps)), np.diff(off))
     vi = np.floor(v).astype(np.int64)
@@ -240,6 +251,17 @@ def split_paths(ps: PathSet, paths: np.ndarray, params: Params, band: float,
     return c[inside]
 
 
+def _fixed_keys(n: int, n_cut: int | None, same: bool = False) -> tuple[np.ndarray, np.ndarray] | None:
+    """interference_pairs keys that leave out pairs between two fixed paths (index >= n_cut)
+    and, with `same`, a path's pairs with itself."""
+    if n_cut is None and not same:
+        return None
+    idx = np.arange(n)
+    fixed = idx >= (n if n_cut is None else n_cut)
+    q = np.where(fixed, -1, idx)
+    return q, (q if same else np.where(fixed, -1, -2 - idx))
+
+
 def self_plough(ps: PathSet, paths: np.ndarray, params: Params, band: float) -> tuple[np.ndarray, np.ndarray]:
     """Per path of ps, how much each of `paths` ploughs itself printed forward and reversed
     (pairs of its own samples beyond the tolerance); 0 for the others."""
@@ -303,7 +325,7 @@ def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, round
     for _ in range(rounds):
         cur, pmap = _pieces(ps, runs + fixed_runs)
         orig = path_of_v[np.clip(np.floor(pmap).astype(np.int64), 0, len(path_of_v) - 1)]
-        cuts = split_paths(cur, np.arange(len(cur)), params, band, key=orig)
+        cuts = split_paths(cur, np.arange(len(cur)), params, band, key=orig, n_cut=len(runs))
         if len(cuts) == 0:
             break
         new_runs = cut_runs(runs, pmap, cur.off, cuts, arc, min_len)
@@ -462,14 +484,16 @@ def _pieces(ps: PathSet, runs: list) -> tuple[PathSet, np.ndarray]:
                    np.ones(len(runs), bool), roles, {}), pos
 
 
-def constraint_edges(pieces: PathSet, params: Params, band: float):
+def constraint_edges(pieces: PathSet, params: Params, band: float, n_touched: int | None = None):
     """Edges A -> B (A lower: print A first) between the pieces, the number of piece pairs
     whose two sides disagree (2-cycles, decided by the larger height difference) and each
-    edge's weight (how deep the plough would be if it were violated, mm)."""
+    edge's weight (how deep the plough would be if it were violated, mm). Pieces from index
+    n_touched on are untouched (flat at the layer's Z): no edge joins two of them."""
     n = len(pieces)
     e = interference.eps(params.w, params.tau, params.alpha_deg, pieces.h)
     own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
-    v, g, dz, _, _ = interference_pairs(pieces, np.arange(n), params, e, own, e / 2, sample=params.w / 2)
+    v, g, dz, _, _ = interference_pairs(pieces, np.arange(n), params, e, own, e / 2, sample=params.w / 2,
+                                        keys=_fixed_keys(n, n_touched, same=True))
     if n == 0 or len(v) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), 0, np.zeros(0)
     path_of_v = np.repeat(np.arange(n), np.diff(pieces.off))
@@ -949,7 +973,7 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         fixed_runs = _whole(ps, near)
         nT = len(runs)
         allp, pmap = _pieces(ps, runs + fixed_runs)
-        src_e, dst_e, conflicts, wts = constraint_edges(allp, params, band)
+        src_e, dst_e, conflicts, wts = constraint_edges(allp, params, band, nT)
         pieces, _ = _pieces(ps, runs)
         # Untouched paths print as the slicer put them; a touched piece lower than one of them
         # goes before them all (with everything it waits on), the rest after.

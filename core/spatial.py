@@ -169,14 +169,19 @@ class SegmentGrid:
         si = self.seg[np.repeat(lo - np.cumsum(cnt) + cnt, cnt) + np.arange(int(cnt.sum()))]
         return qi, si
 
-    def closest(self, q: np.ndarray, radius: float | None = None
+    def closest(self, q: np.ndarray, radius: float | None = None,
+                skip: tuple[np.ndarray, np.ndarray] | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Every (query, segment) pair whose XY distance is <= radius (<= the grid's): query
         index, segment index, distance and the parameter t in [0, 1] of the segment's closest
-        point, sorted by query then segment."""
+        point, sorted by query then segment. skip = (key per query, key per segment): pairs
+        whose two keys are equal are not wanted (left out before any distance is taken)."""
         r = self.radius if radius is None else float(radius)
         q = np.asarray(q, float).reshape(-1, 2)
         qi, si = self.candidates(q)
+        if skip is not None and len(qi):
+            want = np.asarray(skip[0])[qi] != np.asarray(skip[1])[si]
+            qi, si = qi[want], si[want]
         if len(qi) == 0:
             return qi, si, np.zeros(0), np.zeros(0)
         a = self.a[si]
