@@ -571,46 +571,62 @@ def break_cycles(n: int, src: np.ndarray, dst: np.ndarray, height: np.ndarray,
 
 # ---- seams ---------------------------------------------------------------------------------
 
+class Contour:
+    """The layer's contour (external perimeters, else the convex hull), densified every w/2,
+    with the exterior angle at each of its points: built once per layer, asked for the angle
+    opening to the outside at any points (see contour_theta)."""
+
+    def __init__(self, ps: PathSet, w: float) -> None:
+        self.grid = None
+        loops = [ps.xyz[ps.path(p), :2] for p in range(len(ps))
+                 if any(k in (ps.role[p] if p < len(ps.role) else "") for k in _CONTOUR)]
+        loops = [l for l in loops if len(l) >= 3]
+        if not loops and len(ps.xyz) >= 3:
+            hull = _hull(ps.xyz[:, :2])
+            if len(hull) >= 3:
+                loops = [np.vstack([hull, hull[:1]])]
+        if not loops:
+            return
+        vx, ang = [], []
+        sides = _model_sides([l[:-1] if len(l) > 3 else l for l in loops], loops)
+        for loop, side in zip(loops, sides):
+            loop = _densify(loop, w / 2)
+            closed = np.linalg.norm(loop[0] - loop[-1]) < w
+            pts = loop[:-1] if closed and len(loop) > 3 else loop
+            prev = np.roll(pts, 1, axis=0)
+            nxt = np.roll(pts, -1, axis=0)
+            a, b = pts - prev, nxt - pts
+            phi = np.arctan2(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0], np.einsum("ij,ij->i", a, b))
+            if not closed:
+                phi[0] = phi[-1] = 0.0
+            vx.append(pts)
+            ang.append(math.pi + side * phi)
+        self.ang = np.concatenate(ang)
+        self.grid = PointGrid(np.vstack(vx), self.ang, 2 * w)
+
+    def theta(self, points: np.ndarray) -> np.ndarray:
+        """The exterior angle at the sharpest contour point within 2w of each point, or 2 pi
+        for points away from the contour."""
+        points = np.asarray(points, float).reshape(-1, 2)
+        out = np.full(len(points), 2 * math.pi)
+        if self.grid is None or len(points) == 0:
+            return out
+        qi, pi = self.grid.pairs(points)
+        if len(qi):
+            ang = self.ang
+            dev = np.abs(ang[pi] - math.pi)
+            o = np.lexsort((-dev, qi))
+            qi, pi = qi[o], pi[o]
+            first = np.concatenate([[True], qi[1:] != qi[:-1]])
+            out[qi[first]] = ang[pi[first]]
+        return np.clip(out, 0.0, 2 * math.pi)
+
+
 def contour_theta(ps: PathSet, points: np.ndarray, w: float) -> np.ndarray:
     """Angle opening to the outside of the layer at each point: the exterior angle of the
     layer's contour (external perimeters, else the convex hull) at the sharpest contour vertex
     within 2w, or 2 pi for points away from the contour."""
-    points = np.asarray(points, float).reshape(-1, 2)
-    out = np.full(len(points), 2 * math.pi)
-    loops = [ps.xyz[ps.path(p), :2] for p in range(len(ps))
-             if any(k in (ps.role[p] if p < len(ps.role) else "") for k in _CONTOUR)]
-    loops = [l for l in loops if len(l) >= 3]
-    if not loops and len(ps.xyz) >= 3:
-        hull = _hull(ps.xyz[:, :2])
-        if len(hull) >= 3:
-            loops = [np.vstack([hull, hull[:1]])]
-    if not loops or len(points) == 0:
-        return out
-    vx, ang = [], []
-    sides = _model_sides([l[:-1] if len(l) > 3 else l for l in loops], loops)
-    for loop, side in zip(loops, sides):
-        loop = _densify(loop, w / 2)
-        closed = np.linalg.norm(loop[0] - loop[-1]) < w
-        pts = loop[:-1] if closed and len(loop) > 3 else loop
-        prev = np.roll(pts, 1, axis=0)
-        nxt = np.roll(pts, -1, axis=0)
-        a, b = pts - prev, nxt - pts
-        phi = np.arctan2(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0], np.einsum("ij,ij->i", a, b))
-        if not closed:
-            phi[0] = phi[-1] = 0.0
-        vx.append(pts)
-        ang.append(math.pi + side * phi)
-    vx = np.vstack(vx)
-    ang = np.concatenate(ang)
-    grid = PointGrid(vx, ang, 2 * w)
-    qi, pi = grid.pairs(points)
-    if len(qi):
-        dev = np.abs(ang[pi] - math.pi)
-        o = np.lexsort((-dev, qi))
-        qi, pi = qi[o], pi[o]
-        first = np.concatenate([[True], qi[1:] != qi[:-1]])
-        out[qi[first]] = ang[pi[first]]
-    return np.clip(out, 0.0, 2 * math.pi)
+    return Contour(ps, w).theta(points)
 
 
 def _densify(loop: np.ndarray, step: float) -> np.ndarray:
@@ -747,26 +763,27 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
     }
     undo_log: list = []
 
+    # Entry k of node k // 2, orientation k % 2; distances between every exit and entry, once
+    # (the search asks for a row per expansion), while the matrix is small.
+    g_flat = gc.reshape(-1)
+    d_all = np.hypot(ends[None, :, 0] - ends[:, None, 0], ends[None, :, 1] - ends[:, None, 1]) if n <= 512 else None
+
     def candidates(limit: int):
         avail = np.nonzero(~st["placed"] & (st["indeg"] == 0))[0]
         if len(avail) == 0:
             return []
-        cur_xy = start_xy if st["cur"] < 0 else ends[st["cur"]]
-        out = []
-        for ori in (0, 1):
-            cand = avail if ori == 0 else avail[can_rev[avail]]
-            if len(cand) == 0:
-                continue
-            k = 2 * cand + ori
-            d = np.hypot(*(ends[k] - cur_xy).T)
-            c = np.where((d <= D) | (st["free"][k] > 0), 0.0, gc[cand, ori])
-            out.append((c, d, cand, np.full(len(cand), ori)))
-        c = np.concatenate([x[0] for x in out])
-        d = np.concatenate([x[1] for x in out])
-        nodes = np.concatenate([x[2] for x in out])
-        oris = np.concatenate([x[3] for x in out])
+        k = np.concatenate([2 * avail, 2 * avail[can_rev[avail]] + 1])
+        cur = st["cur"]
+        if cur < 0:
+            d = d_start[k]
+        elif d_all is not None:
+            d = d_all[cur, k]
+        else:
+            d = np.hypot(*(ends[k] - ends[cur]).T)
+        c = np.where((d <= D) | (st["free"][k] > 0), 0.0, g_flat[k])
+        nodes = k >> 1
         take = np.lexsort((nodes, d, c))[:limit]
-        return [(float(c[i]), float(d[i]), int(nodes[i]), int(oris[i])) for i in take]
+        return [(float(c[i]), float(d[i]), int(nodes[i]), int(k[i] & 1)) for i in take.tolist()]
 
     def apply(c: float, d: float, j: int, ori: int) -> None:
         placed = st["placed"]
@@ -927,7 +944,8 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         return emit.in_place_plan(ps, a, b), stats
     first_v = ps.xyz[ps.off[:-1], :2]
     last_v = ps.xyz[np.maximum(ps.off[1:] - 1, 0), :2]
-    theta_first = contour_theta(ps, first_v, params.w)
+    contour = Contour(ps, params.w)
+    theta_first = contour.theta(first_v)
     # A path that ploughs itself only one way round (a zigzag going downhill) is turned round
     # before any splitting: one reversal instead of a cut per line.
     ps, stats["reversed"] = orient(ps, touched, params, band, bool(cfg["reverse_perimeters"]))
@@ -990,7 +1008,7 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         stats["subpaths"] += int(len(sp.v0))
         first = pieces.xyz[sp.v0, :2]
         last = pieces.xyz[sp.v1, :2]
-        theta = contour_theta(ps, np.vstack([first, last]), params.w)
+        theta = contour.theta(np.vstack([first, last]))
         gap_cost = np.column_stack([1 + theta[:len(first)] / (2 * math.pi), 1 + theta[len(first):] / (2 * math.pi)])
         can_rev = np.array([reversible(ps.role[p] if p < len(ps.role) else "", bool(cfg["reverse_perimeters"]))
                             for p in sp.parent.tolist()], bool)

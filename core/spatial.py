@@ -9,6 +9,10 @@ from __future__ import annotations
 import numpy as np
 
 
+_DX = np.repeat(np.arange(-1, 2), 3)
+_DY = np.tile(np.arange(-1, 2), 3)
+
+
 class PointGrid:
     def __init__(self, xy: np.ndarray, values: np.ndarray, radius: float) -> None:
         self.radius = float(radius)
@@ -39,28 +43,19 @@ class PointGrid:
         if len(self.xy) == 0 or len(q) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         ij = np.floor((q - self.origin) / self.cell).astype(np.int64)
-        qi_all, pi_all = [], []
-        for dx in (-1, 0, 1):
-            for dy in (-1, 0, 1):
-                ci = ij[:, 0] + dx
-                cj = ij[:, 1] + dy
-                ok = (ci >= 0) & (cj >= 0) & (ci < self.shape[0]) & (cj < self.shape[1])
-                qidx = np.nonzero(ok)[0]
-                key = ci[qidx] * self.shape[1] + cj[qidx]
-                lo, hi = self.starts[key], self.starts[key + 1]
-                cnt = hi - lo
-                if cnt.sum() == 0:
-                    continue
-                rep_q = np.repeat(qidx, cnt)
-                # Offsets inside each cell's run: a vectorised "arange per row".
-                run = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-                pts = self.order[np.repeat(lo, cnt) + run]
-                qi_all.append(rep_q)
-                pi_all.append(pts)
-        if not qi_all:
+        # The 3x3 block of every query at once, pass by pass (dx, dy), queries in order within
+        # a pass: the order the pairs have always come in.
+        ci = ij[None, :, 0] + _DX[:, None]
+        cj = ij[None, :, 1] + _DY[:, None]
+        ok = ((ci >= 0) & (cj >= 0) & (ci < self.shape[0]) & (cj < self.shape[1])).ravel()
+        key = (ci * self.shape[1] + cj).ravel()[ok]
+        lo = self.starts[key]
+        cnt = self.starts[key + 1] - lo
+        total = int(cnt.sum())
+        if total == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        qi = np.concatenate(qi_all)
-        pi = np.concatenate(pi_all)
+        qi = np.repeat(np.tile(np.arange(len(q)), 9)[ok], cnt)
+        pi = self.order[np.repeat(lo - np.cumsum(cnt) + cnt, cnt) + np.arange(total)]
         d = q[qi] - self.xy[pi]
         near = np.einsum("ij,ij->i", d, d) <= r * r
         return qi[near], pi[near]

@@ -128,3 +128,18 @@ def test_segment_grid_finds_exactly_the_pairs_within_reach(segs, pts, r, cell):
     # The checker's entry point gives the same.
     q2, s2, _, _ = closest_pairs(q, a, b, r)
     assert np.array_equal(q2, qi) and np.array_equal(s2, si)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(_coord, _coord), min_size=0, max_size=40),
+       st.lists(st.tuples(_coord, _coord), min_size=0, max_size=40), st.floats(0.05, 8.0))
+def test_point_grid_pairs_are_every_point_within_the_radius_once(pts, qs, r):
+    import numpy as np
+    from sublayer.core.spatial import PointGrid
+    p = np.asarray(pts, float).reshape(-1, 2)
+    q = np.asarray(qs, float).reshape(-1, 2)
+    qi, pi = PointGrid(p, np.zeros(len(p)), r).pairs(q)
+    got = sorted(zip(qi.tolist(), pi.tolist()))
+    d2 = ((q[:, None, :] - p[None, :, :]) ** 2).sum(axis=2) if len(p) and len(q) else np.zeros((len(q), len(p)))
+    want = sorted(zip(*[x.tolist() for x in np.nonzero(d2 <= r * r)]))
+    assert got == want
