@@ -146,7 +146,13 @@ class Assembler:
         self.counters["accepted"] += 1
         self.last_accept = time.monotonic()
         if self.engine is None:
-            self._append_plain(line)
+            segments = self.segments
+            if segments and segments[-1].index is None:
+                segments[-1].lines.append(line)
+            else:
+                self.segments.append(Segment(deque([line])))
+            self.wake()
+            return self.buffered <= PASS_AHEAD   # room() > 0, as below
         else:
             closed = self.engine.feed(line)
             self.timing.feed(line)
@@ -158,12 +164,6 @@ class Assembler:
             self._arm_idle()
         self.wake()
         return self.has_room()
-
-    def _append_plain(self, line: str) -> None:
-        if self.segments and self.segments[-1].index is None:
-            self.segments[-1].lines.append(line)
-        else:
-            self.segments.append(Segment(deque([line])))
 
     def _close_open(self, index: Optional[int], reason: str = "") -> None:
         lines, self.open = self.open, []
@@ -200,13 +200,16 @@ class Assembler:
         self.wake()
 
     # ---- output --------------------------------------------------------------------------
-    def pop(self) -> Optional[str]:
-        """Next line for the printer, or None (nothing ready, or the head layer is processing)."""
+    def pop(self, limit: Optional[int] = None) -> Optional[str]:
+        """Next line for the printer, or None (nothing ready, the head layer is processing, or
+        the next line is longer than `limit` characters: it stays first in line)."""
         while self.segments:
             seg = self.segments[0]
             if not seg.resolved and not self._try_resolve(seg):
                 return None
             if seg.lines:
+                if limit is not None and len(seg.lines[0]) > limit:
+                    return None
                 line = seg.lines.popleft()
                 self._consumed(seg)
                 return line

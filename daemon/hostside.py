@@ -32,6 +32,7 @@ class HostHandler(Protocol):
     def host_command(self, command: str, code: str) -> bool: ...   # True: room, ok now; False: hold the ok
     def host_immediate(self, command: str) -> None: ...  # answer later via HostSide.send
     def host_reset(self) -> None: ...                    # M110 (a new session or print start)
+    def host_batch(self, begin: bool) -> None: ...       # around each batch of host lines (one read)
 
 
 class HostSide:
@@ -161,20 +162,31 @@ class HostSide:
         if not data:
             return
         self.last_rx = time.monotonic()
-        buf = self._inbuf + data
-        lines = buf.replace(b"\r", b"\n").split(b"\n")
+        if self._inbuf:
+            data = self._inbuf + data
+        if b"\r" in data:
+            data = data.replace(b"\r", b"\n")
+        lines = data.split(b"\n")
         self._inbuf = lines.pop()
         if len(self._inbuf) > MAX_LINE:
             lines.append(self._inbuf)
             self._inbuf = b""
-        self.cork()   # answers to this batch of lines go out in one write
+        if not lines:   # part of a line: nothing to answer yet
+            return
+        # Answers to this batch of lines go out in one write, after the handler has acted on
+        # the whole batch (one write to the printer for all the lines it can take now).
+        self.cork()
         try:
-            for raw in lines:
-                try:
-                    self.handle_line(raw)
-                except Exception:  # one bad line must never take the daemon down
-                    log.exception("host line %r", raw[:80])
-                    self.errors += 1
+            self.handler.host_batch(True)
+            try:
+                for raw in lines:
+                    try:
+                        self.handle_line(raw)
+                    except Exception:  # one bad line must never take the daemon down
+                        log.exception("host line %r", raw[:80])
+                        self.errors += 1
+            finally:
+                self.handler.host_batch(False)
         finally:
             self.uncork()
 
@@ -182,6 +194,12 @@ class HostSide:
         if b"M112" in raw and lineproto.has_m112(raw):
             self.handler.host_emergency(raw)
             return
+        if len(raw) <= MAX_LINE:
+            command = lineproto.fast_command(raw, self.last_n + 1)
+            if command is not None:   # the usual well-formed next line: no full parse
+                self.last_n += 1
+                self._accept(command, lineproto.command_code(command))
+                return
         if not raw.strip():
             return
         if len(raw) > MAX_LINE:
@@ -230,7 +248,7 @@ class HostSide:
             self.handler.host_immediate(command)
             return
         if self.handler.host_command(command, code) and not self.owed_oks:
-            self.send("ok")
+            self._write(b"ok\n")
         else:
             self.owed_oks += 1
 

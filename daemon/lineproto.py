@@ -32,7 +32,7 @@ def checksum(data: bytes) -> int:
 def format_line(number: int, command: str) -> bytes:
     """`N<n> <command>*<cs>\\n` as a host sends it to a printer."""
     body = f"N{number} {command}".encode("ascii", "replace")
-    return body + b"*" + str(checksum(body)).encode() + b"\n"
+    return b"%s*%d\n" % (body, checksum(body))
 
 
 def strip_comment(text: str) -> str:
@@ -88,12 +88,44 @@ def parse_host_line(raw: bytes) -> HostLine:
     return HostLine(raw, "ok", number, command)
 
 
+def fast_command(raw: bytes, number: int) -> Optional[str]:
+    """The command of `raw` when it is exactly `N<number> <command>*<checksum>` with a correct
+    checksum, no comment and ASCII only (the form every host sends); else None, and the caller
+    falls back to `parse_host_line`, which gives the same command for every line this accepts.
+
+    The fast path of the firmware face: bytes checks only, no regex, no HostLine object."""
+    prefix = b"N%d " % number
+    if not raw.startswith(prefix):
+        return None
+    star = raw.rfind(b"*")
+    cs_text = raw[star + 1:]
+    if star < len(prefix) or not cs_text.isdigit() or len(cs_text) > 3:
+        return None
+    cmd = raw[len(prefix):star]
+    if b";" in cmd or not cmd.isascii() or int(cs_text) != checksum(raw[:star]):
+        return None
+    return cmd.decode("ascii").strip()
+
+
+_CODES: dict[str, str] = {}   # first word -> command code, for words that are exactly a code
+_CODES_MAX = 4096             # bounded: a host sending endless distinct words cannot grow it
+
+
 def command_code(command: str) -> str:
     """`G1`, `M105`, `T0`, ... upper-case without leading zeros; '' when there is none."""
+    head = command.partition(" ")[0]
+    code = _CODES.get(head)
+    if code is not None:
+        return code
     m = _CODE.match(command)
     if not m:
         return ""
-    return f"{m.group(1).upper()}{int(m.group(2))}"
+    code = f"{m.group(1).upper()}{int(m.group(2))}"
+    # The code depends on the first word alone when the match is that whole word
+    # (`G 1 X5` or `G1X5` do not qualify and are matched every time).
+    if m.end() == len(head) and len(_CODES) < _CODES_MAX:
+        _CODES[head] = code
+    return code
 
 
 def n_param(command: str) -> Optional[int]:

@@ -44,7 +44,7 @@ class PrinterHandler(Protocol):
     def printer_batch(self, begin: bool) -> None: ...           # around each batch of printer lines
 
 
-@dataclass
+@dataclass(slots=True)
 class Entry:
     number: Optional[int]
     command: str
@@ -75,6 +75,7 @@ class PrinterSide:
         self._next = 1
         self._history: dict[int, Entry] = {}
         self._inflight: deque[Entry] = deque()
+        self._inflight_bytes = 0     # sum of nbytes in _inflight (character counting)
         self._rewind: deque[Entry] = deque()
         self._immediate: deque[str] = deque()
         self._swallow = 0
@@ -85,6 +86,8 @@ class PrinterSide:
         self._resend_hold: Optional[asyncio.TimerHandle] = None
         self._inbuf = b""
         self._cork: list[bytes] | None = None
+        self._batch = False          # inside a batch of printer lines: pump once, at its end
+        self._pump_due = self._progress_due = False
         self._last_rx = 0.0
         self._last_hello = 0.0
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -141,6 +144,7 @@ class PrinterSide:
     def _forget(self) -> None:
         """Drop everything in flight: the board that had it is gone or reset."""
         self._inflight.clear()
+        self._inflight_bytes = 0
         self._rewind.clear()
         self._immediate.clear()
         self._history.clear()
@@ -180,7 +184,7 @@ class PrinterSide:
         self.counters["timeouts"] += 1
         log.warning("printer silent for %.0f s with %d line(s) in flight; probing with M105",
                     self.timeout, len(self._inflight))
-        self._inflight.popleft()
+        self._inflight_bytes -= self._inflight.popleft().nbytes
         self._last_rx = time.monotonic()
         self._write(b"M105\n")
         self.pump()
@@ -197,6 +201,7 @@ class PrinterSide:
         """
         data = command.encode("ascii", "replace") + b"\n"
         self._inflight.append(Entry(None, command, "imm", len(data)))
+        self._inflight_bytes += len(data)
         self._write(data)
 
     def emergency(self, raw: bytes = b"M112") -> None:
@@ -206,59 +211,70 @@ class PrinterSide:
         if self.connected:
             self._set_state("halted")
 
-    def _window_free(self, nbytes: int) -> bool:
+    def _room(self) -> Optional[int]:
+        """Bytes the board can take now; None: nothing in flight, any one line may go."""
         if not self._inflight:
-            return True
+            return None
         if self.rx_buffer <= 0:
-            return False
-        return sum(e.nbytes for e in self._inflight) + nbytes <= self.rx_buffer
+            return 0
+        return self.rx_buffer - self._inflight_bytes
 
     def pump(self) -> None:
         """Send as many lines as the window allows: resends, then immediates, then the job.
 
-        Lines sent in one pump go out in one write (fewer wake-ups of the board's reader)."""
+        Lines sent in one pump go out in one write (fewer wake-ups of the board's reader).
+        Within a batch of printer lines the pump runs once, at the batch's end."""
+        if self._batch:
+            self._pump_due = True
+            return
         if self.state != "operational" or self._resend_hold is not None:
             return
-        self._cork = []
+        if self._inflight and self.rx_buffer <= 0:   # ping-pong, the line is out: nothing to do
+            return
+        self._cork = cork = []
         try:
             self._fill()
         finally:
-            data, self._cork = b"".join(self._cork), None
-            if data:
-                self._write(data)
+            self._cork = None
+            if cork:
+                self._write(cork[0] if len(cork) == 1 else b"".join(cork))
 
     def _fill(self) -> None:
         while True:
+            room = self._room()
+            if room is not None and room <= 0:
+                return
             if self._rewind:
                 e = self._rewind[0]
                 data = lineproto.format_line(e.number, e.command)
-                if not self._window_free(len(data)):
+                if room is not None and len(data) > room:
                     return
                 self._rewind.popleft()
                 self._put(e, data)
                 continue
+            # characters a line of n command characters takes: N<number> <cmd>*<cs>\n
+            limit = None if room is None else room - len(str(self._next)) - 7
             if self._immediate:
                 cmd, tag = self._immediate[0], "imm"
-            elif not self.paused:
-                cmd, tag = None, "job"
+                if limit is not None and len(cmd) > limit:
+                    return
+                self._immediate.popleft()
+            elif self.paused:
+                return
             else:
-                return
-            if self._inflight and not self._window_free(16 + len(cmd or "")):
-                return
-            if cmd is None:
-                cmd = self.source()
+                cmd, tag = self.source(limit), "job"
                 if cmd is None:
                     return
-            else:
-                self._immediate.popleft()
             self._send(Entry(None, cmd, tag, 0))
 
     def _send(self, e: Entry) -> None:
-        e.number = self._next
-        self._next += 1
-        data = lineproto.format_line(e.number, e.command)
-        self._history[e.number] = e
-        self._history.pop(e.number - HISTORY, None)
+        n = e.number = self._next
+        self._next = n + 1
+        data = lineproto.format_line(n, e.command)
+        history = self._history
+        history[n] = e
+        if n >= HISTORY:
+            history.pop(n - HISTORY, None)
         if e.tag == "job":
             self.counters["sent"] += 1
         self._put(e, data)
@@ -266,7 +282,9 @@ class PrinterSide:
     def _put(self, e: Entry, data: bytes) -> None:
         e.nbytes = len(data)
         self._inflight.append(e)
-        self.max_inflight = max(self.max_inflight, len(self._inflight))
+        self._inflight_bytes += e.nbytes
+        if len(self._inflight) > self.max_inflight:
+            self.max_inflight = len(self._inflight)
         if self._cork is not None:
             self._cork.append(data)
         else:
@@ -293,13 +311,29 @@ class PrinterSide:
             self._vanished(reason)
             return
         self._last_rx = time.monotonic()
+        if data == b"ok\n" and not self._inbuf:   # the usual answer, alone: no batch needed
+            try:
+                self._on_ok("ok")
+            except Exception:
+                log.exception("printer line b'ok'")
+            return
         lines = (self._inbuf + data).split(b"\n")
         self._inbuf = lines.pop()[-4096:]
         self.handler.printer_batch(True)
+        self._batch = True
         try:
             self._lines(lines)
         finally:
-            self.handler.printer_batch(False)
+            self._batch = False
+            try:
+                if self._pump_due:
+                    self._pump_due = False
+                    self.pump()
+                if self._progress_due:
+                    self._progress_due = False
+                    self.handler.printer_progress()
+            finally:
+                self.handler.printer_batch(False)
 
     def _lines(self, lines: list[bytes]) -> None:
         for raw in lines:
@@ -365,6 +399,7 @@ class PrinterSide:
             return
         self._stale = 0   # the printer is past every line sent before the last rewind
         e = self._inflight.popleft()
+        self._inflight_bytes -= e.nbytes
         if "T:" in text:
             self.temperatures.update(parse_temperatures(text))
         if e.tag == "job":
@@ -374,7 +409,10 @@ class PrinterSide:
         elif e.tag == "hello" and self.state == "connecting":
             self._set_state("operational")
         self.pump()
-        self.handler.printer_progress()
+        if self._batch:
+            self._progress_due = True
+        else:
+            self.handler.printer_progress()
 
     def _on_resend(self, n: int) -> None:
         """Rewind to line n, unless this request is a stale one.
@@ -403,6 +441,7 @@ class PrinterSide:
         self._stale = max(0, sum(1 for e in self._inflight if e.number is not None and e.number >= n) - 1)
         self._rewound_to = n
         self._inflight = kept
+        self._inflight_bytes = sum(e.nbytes for e in kept)
         self._rewind = deque(self._history[k] for k in range(n, self._next) if k in self._history)
         if self._ok_after_resend is None:
             self._resend_hold = self._loop.call_later(RESEND_OK_GRACE, self._resend_timeout)

@@ -99,6 +99,7 @@ class Daemon:
         self._mesh_factory: Optional[Callable[[], LayerEngine]] = None
         self.job = {"active": False, "paused": False, "aborted": False}
         self._pause_extra = 0
+        self._host_batch = self._wake_due = False   # see host_batch()
         self.last_layer: Optional[dict] = None
         self._details: OrderedDict[int, dict] = OrderedDict()
         self._rate = (time.monotonic(), 0, 0.0)
@@ -229,6 +230,16 @@ class Daemon:
         self.job["aborted"] = False
         self.assembler.new_job()
 
+    def host_batch(self, begin: bool) -> None:
+        # Lines of one host read are all taken before the printer is pumped: the lines it can
+        # take now go out in one write, and the host's oks for them in one write after that.
+        if begin:
+            self._host_batch = True
+        else:
+            self._host_batch = False
+            if self._wake_due:
+                self._wake()
+
     # ---- PrinterHandler ------------------------------------------------------------------
     def printer_output(self, line: str) -> None:
         self.host.send(line)
@@ -263,16 +274,23 @@ class Daemon:
 
     # ---- flow ----------------------------------------------------------------------------
     def _wake(self) -> None:
+        if self._host_batch:
+            self._wake_due = True
+            return
+        self._wake_due = False
         self.printer.pump()
         self._release()
 
     def _release(self) -> None:
-        # as many withheld oks as lines fit: a host with several lines in flight is never left
-        # waiting for an ok after the buffer drained
-        if self.host.owed_oks:
+        # As many withheld oks as lines fit, and at least one for every line that already left
+        # the buffer (as Marlin oks a command once it is taken from its queue): a host with
+        # several lines in flight is never left waiting for an ok after the buffer drained.
+        owed = self.host.owed_oks
+        if owed:
             room = self.assembler.room()
             if room <= 0:
-                room = self._pause_slack(self.host.owed_oks)
+                room = self._pause_slack(owed)
+            room = max(room, owed - self.assembler.buffered)
             if room > 0:
                 self.host.release_oks(room)
 
