@@ -11,7 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .gcode import MOVE, Program
+from .arcs import arc_polyline
+from .gcode import ARC, MOVE, Program
 from .spatial import PointGrid
 
 
@@ -111,10 +112,11 @@ def _hold_covered(xyz: np.ndarray, off: np.ndarray, top: np.ndarray, delta: np.n
 
 
 def candidate_moves(program: Program, a: int, b: int, exclude_roles: tuple) -> np.ndarray:
-    """Lines in [a, b) that anti-aliasing may rewrite: plain G0/G1 extrusions in a safe state
-    whose role is not excluded (arcs, relative-XYZ and inch blocks pass through)."""
+    """Lines in [a, b) that anti-aliasing may rewrite: G0/G1 and G2/G3 extrusions in a safe
+    state whose role is not excluded (relative-XYZ and inch blocks pass through)."""
     sl = slice(a, b)
-    ok = program.extruding[sl] & (program.kind[sl] == MOVE) & ~program.unsafe[sl]
+    kind = program.kind[sl]
+    ok = program.extruding[sl] & ((kind == MOVE) | (kind == ARC)) & ~program.unsafe[sl]
     if exclude_roles and len(program.roles) > 1:
         bad_role = np.array([any(x in r for x in exclude_roles) for r in program.roles], bool)
         ok &= ~bad_role[program.role[sl]]
@@ -141,14 +143,25 @@ def displace(program: Program, a: int, b: int, z: float, h: float, caster, param
 
     start = program.start_xyz[idx]
     end = program.xyz[idx]
+    step = params.resample * params.w
     seg_len = np.linalg.norm(end[:, :2] - start[:, :2], axis=1)
-    pieces = np.maximum(1, np.ceil(seg_len / (params.resample * params.w) - 1e-9).astype(np.int64))
+    pieces = np.maximum(1, np.ceil(seg_len / step - 1e-9).astype(np.int64))
+    # An arc is followed along its curve, in pieces no longer than a straight line's; once
+    # rewritten it is a polyline (G1), like every anti-aliased path.
+    arcs = {int(j): arc_polyline(start[j], end[j], program.lines[idx[j]], step=step)[1:]
+            for j in np.nonzero(program.kind[idx] == ARC)[0]}
+    for j, p in arcs.items():
+        pieces[j] = len(p)
 
     # Vertex layout per path: its start point, then every piece's end point.
     piece_seg = np.repeat(np.arange(len(idx)), pieces)
     k_in_seg = np.arange(len(piece_seg)) - np.repeat(np.cumsum(pieces) - pieces, pieces)
     t = (k_in_seg + 1) / pieces[piece_seg]
     pts = start[piece_seg] + (end[piece_seg] - start[piece_seg]) * t[:, None]
+    if arcs:
+        first_piece = np.cumsum(pieces) - pieces
+        for j, p in arcs.items():
+            pts[first_piece[j]:first_piece[j] + pieces[j]] = p
     piece_path = p_of[piece_seg]
     pieces_per_path = np.bincount(piece_path, minlength=n_paths)
     off = np.concatenate([[0], np.cumsum(pieces_per_path + 1)])
@@ -164,6 +177,11 @@ def displace(program: Program, a: int, b: int, z: float, h: float, caster, param
     # An original vertex ends its segment (or starts a path): it is never merged away.
     original = is_first.copy()
     original[~is_first] = k_in_seg == pieces[piece_seg] - 1
+    if arcs:
+        # An arc's points are not on a line: merging them back would cut its curve to chords.
+        on_arc = np.zeros(len(idx), bool)
+        on_arc[list(arcs)] = True
+        original[~is_first] |= on_arc[piece_seg]
     xyz[:, 2] = z
 
     # Cast, keep top-facing hits in the window, clamp to the thickness bounds.

@@ -1,6 +1,7 @@
 """Anti-aliasing properties on programs made in code over an analytic wedge, and on fixtures."""
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -252,3 +253,73 @@ def test_a_raised_bead_below_takes_its_overlap_off_the_flow(raised, delta):
     thick = max(h + delta - raised, params.t_min_w * params.w)
     # The same path laid flat on a flat layer gets h's worth: the ratio is the thickness's.
     assert ps.e.sum() == pytest.approx(flat.e.sum() * thick / h, rel=1e-6)
+
+
+# ---- arcs -----------------------------------------------------------------------------------
+
+def _arc_program(cx: float, cy: float, r: float, z: float = 2.6, h: float = 0.6) -> str:
+    """Two layers; the second prints a counter-clockwise half circle (G3, I J) of radius r
+    around (cx, cy) from its right to its left end, then a straight line back."""
+    return "\n".join([
+        "G21", "G90", "M83", "G92 E0", f"G1 Z{z - h:.3f} F600", "G1 X0.5 Y0.5 F9000",
+        "G1 X1.5 Y0.5 E0.05 F1800", f"G1 Z{z:.3f} F600", f"G1 X{cx + r:.3f} Y{cy:.3f} F9000",
+        "G1 E0.8 F2100", ";TYPE:Top solid infill", "G1 F1800",
+        f"G3 X{cx - r:.3f} Y{cy:.3f} I{-r:.3f} J0 E{0.05 * math.pi * r:.5f}",
+        f"G1 X{cx + r:.3f} Y{cy:.3f} E{0.1 * r:.5f}", "G1 E-0.8 F2100", "M104 S0", ""])
+
+
+@pytest.mark.parametrize("cx, r", [(3.4, 2.0), (6.0, 3.0)])
+def test_an_arc_is_anti_aliased_along_its_curve(cx, r):
+    # The slab holds the surface for x 1.7..5.1: the first half circle spans it, the second
+    # has a long run beyond it that stays at the layer's Z (and must stay a curve).
+    cy = 10.0
+    prog = gcode.parse(_arc_program(cx, cy, r))
+    lay = layers.split(prog)
+    a, b, z, h = int(lay.start[1]), int(lay.stop[1]), float(lay.z[1]), float(lay.h[1])
+    params = Params(hold=False)
+    ps = antialias.displace(prog, a, b, z, h, CASTER, params)
+    assert ps.touched.all()
+    arc_line = next(i for i in range(a, b) if prog.lines[i].startswith("G3"))
+    p = int(np.nonzero(ps.line_start <= arc_line)[0][-1])
+    xyz = ps.xyz[ps.path(p)]
+    on_arc = xyz[:, 1] > cy + 1e-6            # the half circle lies at y > cy, the chord at cy
+    assert on_arc.sum() >= 6
+    rad = np.hypot(xyz[on_arc, 0] - cx, xyz[on_arc, 1] - cy)
+    assert np.allclose(rad, r, atol=1e-6)    # on the curve, not on its chord
+    # No piece of the arc longer than the resampling step (a merged run would be a chord), and
+    # the vertices follow the surface.
+    k_end = int(np.argmin(np.hypot(xyz[:, 0] - (cx - r), xyz[:, 1] - cy)))   # the arc's end vertex
+    seg = np.linalg.norm(np.diff(xyz[:k_end + 1, :2], axis=0), axis=1)
+    assert seg.max() <= params.resample * params.w + 1e-6
+    lo, hi = params.delta_bounds(h)
+    inside = on_arc & (np.abs(ps.delta) > 1e-6) & (ps.delta > lo + 1e-6) & (ps.delta < hi - 1e-6)
+    assert inside.sum() >= 3
+    assert np.allclose(xyz[inside, 2], wedge_top(xyz[inside, 0]), atol=2e-3)
+    # The written layer: the arc became G1 moves whose points are on the circle.
+    eng = pipeline.Engine(CASTER, params, dict(defaults()["order"]))
+    res, _, _ = eng.layer(prog, a, b, z, h, emit.PrinterState(), None, False)
+    assert not any(l.startswith(("G2", "G3")) for l in res.lines)
+    out = gcode.parse(prog.lines[:a] + res.lines)
+    ext = np.nonzero(out.extruding)[0]
+    ext = ext[ext >= a]
+    pts = out.xyz[ext]
+    up = pts[:, 1] > cy + 1e-6
+    assert np.allclose(np.hypot(pts[up, 0] - cx, pts[up, 1] - cy), r, atol=2e-3)
+    # Extrusion follows thickness: what the arc laid, scaled by its mean thickness.
+    e_src = float(prog.de[arc_line])
+    sl = ps.path(p)
+    e_arc = ps.e[sl][1:k_end + 1].sum()
+    d = ps.delta[sl][:k_end + 1]
+    mid = (2 * h + d[:-1] + d[1:]) / (2 * h)          # equal pieces: the plain mean is the arc's
+    assert e_arc == pytest.approx(e_src * mid.mean(), rel=0.02)
+
+
+def test_an_arc_out_of_reach_stays_verbatim():
+    cx, cy, r = 6.8, 10.0, 1.0                 # x 5.8..7.8: above the slab, nothing in reach
+    text = _arc_program(cx, cy, r)
+    prog = gcode.parse(text)
+    lay = layers.split(prog)
+    a, b, z, h = int(lay.start[1]), int(lay.stop[1]), float(lay.z[1]), float(lay.h[1])
+    eng = pipeline.Engine(CASTER, Params(hold=False), dict(defaults()["order"]))
+    res, _, _ = eng.layer(prog, a, b, z, h, emit.PrinterState(), None, False)
+    assert res.lines == prog.lines[a:b]
