@@ -69,6 +69,19 @@ def local_nearest(qi: np.ndarray, si: np.ndarray, d: np.ndarray, t: np.ndarray,
         return keep
     S = len(prev_seg)
     key = qi.astype(np.int64) * S + si
+    at0 = t <= 1e-9
+    at1 = t >= 1 - 1e-9
+    idx = np.arange(S)
+    if np.all(key[1:] > key[:-1]) and np.all((prev_seg == idx - 1) | (prev_seg < 0)) and \
+            np.all((next_seg == idx + 1) | (next_seg < 0)):
+        # Pairs sorted by (query, segment) and polylines numbered along: the adjoining
+        # segment's pair with the same query, if there is one, is the next pair or the last.
+        inf = np.array([np.inf])
+        before = np.concatenate([[False], key[:-1] == key[1:] - 1]) & (prev_seg[si] >= 0)
+        after = np.concatenate([key[1:] == key[:-1] + 1, [False]]) & (next_seg[si] >= 0)
+        d_prev = np.where(before, np.concatenate([inf, d[:-1]]), np.inf)
+        d_next = np.where(after, np.concatenate([d[1:], inf]), np.inf)
+        return ~(at0 & (d_prev < d - 1e-9)) & ~(at1 & (d_next <= d + 1e-9))
     o = np.argsort(key)
     ks = key[o]
 
@@ -78,8 +91,6 @@ def local_nearest(qi: np.ndarray, si: np.ndarray, d: np.ndarray, t: np.ndarray,
         found = (ks[j] == k2) & (other >= 0)
         return np.where(found, d[o[j]], np.inf)
 
-    at0 = t <= 1e-9
-    at1 = t >= 1 - 1e-9
     keep &= ~(at0 & (lookup(prev_seg[si]) < d - 1e-9))
     keep &= ~(at1 & (lookup(next_seg[si]) <= d + 1e-9))
     return keep
@@ -146,6 +157,8 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
     own_window = eps(w, tau, alpha_deg, 0.0)
     cot = 1.0 / math.tan(math.radians(alpha_deg))
     qe = ei if query is None else ei[np.asarray(query, bool)[ei]]
+    # With the reach fixed, one grid over every bead serves all the chunks.
+    whole = None if rise is None else SegmentGrid(p0[ei, :2], p1[ei, :2], (tau + w) / 2.0 + rise * cot + 1e-6)
     passes = (("ext", qe), ("travel", np.nonzero(trav)[0])) if drags else (("ext", qe),)
     for name, rows in passes:
         key = "ploughs" if name == "ext" else "drags"
@@ -190,8 +203,13 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
             cand = cand[(slo[cand] <= qhi).all(axis=1) & (shi[cand] >= qlo).all(axis=1)]
             if len(cand) == 0:
                 continue
-            qi, ci, d, ts = closest_pairs(cq[:, :2], p0[ei[cand], :2], p1[ei[cand], :2], reach, step)
-            si = cand[ci]
+            if whole is not None:
+                mask = np.zeros(len(ei), bool)
+                mask[cand] = True
+                qi, si, d, ts = whole.closest(cq[:, :2], reach, segs=mask)
+            else:
+                qi, ci, d, ts = closest_pairs(cq[:, :2], p0[ei[cand], :2], p1[ei[cand], :2], reach, step)
+                si = cand[ci]
             keep = ei[si] < cl[qi]
             keep &= local_nearest(qi, si, d, ts, prev_seg, next_seg)
             if name == "ext":

@@ -165,17 +165,21 @@ class SegmentGrid:
         return qi, si
 
     def closest(self, q: np.ndarray, radius: float | None = None,
-                skip: tuple[np.ndarray, np.ndarray] | None = None
+                skip: tuple[np.ndarray, np.ndarray] | None = None, segs: np.ndarray | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Every (query, segment) pair whose XY distance is <= radius (<= the grid's): query
         index, segment index, distance and the parameter t in [0, 1] of the segment's closest
         point, sorted by query then segment. skip = (key per query, key per segment): pairs
-        whose two keys are equal are not wanted (left out before any distance is taken)."""
+        whose two keys are equal are not wanted (left out before any distance is taken); segs
+        (a mask over the segments) limits the pairs to those segments."""
         r = self.radius if radius is None else float(radius)
         q = np.asarray(q, float).reshape(-1, 2)
         qi, si = self.candidates(q)
         if skip is not None and len(qi):
             want = np.asarray(skip[0])[qi] != np.asarray(skip[1])[si]
+            qi, si = qi[want], si[want]
+        if segs is not None and len(qi):
+            want = np.asarray(segs, bool)[si]
             qi, si = qi[want], si[want]
         if len(qi) == 0:
             return qi, si, np.zeros(0), np.zeros(0)

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from sublayer.core.antialias import Params
 from sublayer.core.gcode import parse
-from sublayer.core.interference import check_program, closest_pairs, eps, surface_height
+from sublayer.core.interference import check_program, closest_pairs, eps, local_nearest, surface_height
 from sublayer.core.spatial import SegmentGrid
 from sublayer.daemon.cli import main
 
@@ -143,3 +143,30 @@ def test_point_grid_pairs_are_every_point_within_the_radius_once(pts, qs, r):
     d2 = ((q[:, None, :] - p[None, :, :]) ** 2).sum(axis=2) if len(p) and len(q) else np.zeros((len(q), len(p)))
     want = sorted(zip(*[x.tolist() for x in np.nonzero(d2 <= r * r)]))
     assert got == want
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(_coord, _coord), min_size=2, max_size=30),
+       st.lists(st.tuples(_coord, _coord), min_size=1, max_size=20), st.floats(0.5, 10.0),
+       st.lists(st.integers(1, 29), max_size=4), st.randoms(use_true_random=False))
+def test_local_nearest_is_the_same_for_sorted_and_shuffled_pairs(verts, pts, r, breaks, rnd):
+    """The fast path (pairs sorted by query and segment, polylines numbered along) and the
+    general one (any order) keep the same pairs."""
+    import numpy as np
+    v = np.asarray(verts, float)
+    a, b = v[:-1], v[1:]
+    S = len(a)
+    joined = np.ones(S, bool)
+    joined[[k for k in breaks if k < S]] = False      # strand breaks: segment k starts a new polyline
+    idx = np.arange(S)
+    prev_seg = np.where(joined & (idx > 0), idx - 1, -1)
+    next_seg = np.where(np.concatenate([joined[1:], [False]]), idx + 1, -1)
+    qi, si, d, t = closest_pairs(np.asarray(pts, float), a, b, r)
+    fast = local_nearest(qi, si, d, t, prev_seg, next_seg)
+    perm = list(range(len(qi)))
+    rnd.shuffle(perm)
+    perm = np.asarray(perm, np.int64)
+    slow = np.zeros(len(qi), bool)
+    if len(qi):
+        slow[perm] = local_nearest(qi[perm], si[perm], d[perm], t[perm], prev_seg, next_seg)
+    assert np.array_equal(fast, slow)
