@@ -85,12 +85,45 @@ def near_rows(p0: np.ndarray, p1: np.ndarray, mine: np.ndarray, r: float) -> np.
     blo = np.minimum.reduceat(lo[m_idx], first, axis=0) - r
     bhi = np.maximum.reduceat(hi[m_idx], first, axis=0) + r
     other = np.nonzero(~mine)[0]
-    step = max(1, 2 ** 21 // max(1, len(blo)))
-    for c0 in range(0, len(other), step):
-        o = other[c0:c0 + step]
-        hit = ((lo[o, None, :] <= bhi[None]) & (hi[o, None, :] >= blo[None])).all(axis=2).any(axis=1)
-        keep[o[hit]] = True
+    hit = _boxes_meet(lo[other], hi[other], blo, bhi, r)
+    keep[other[hit]] = True
     return keep
+
+
+def _boxes_meet(lo: np.ndarray, hi: np.ndarray, blo: np.ndarray, bhi: np.ndarray, cell: float) -> np.ndarray:
+    """For each box [lo, hi], whether it overlaps any of the boxes [blo, bhi]: both sets put
+    into the cells of a grid (cell size `cell`), exact tests only where they share a cell."""
+    n = len(lo)
+    out = np.zeros(n, bool)
+    if n == 0 or len(blo) == 0:
+        return out
+    origin = np.minimum(lo.min(axis=0), blo.min(axis=0))
+    top = np.maximum(hi.max(axis=0), bhi.max(axis=0))
+    c = max(cell, float(np.sqrt(np.prod(top - origin + 1e-9) / (1 << 20))), 1e-6)
+    ny = int((top[1] - origin[1]) // c) + 1
+
+    def cells(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        i0 = np.floor((a - origin) / c).astype(np.int64)
+        i1 = np.floor((b - origin) / c).astype(np.int64)
+        nx_, ny_ = i1[:, 0] - i0[:, 0] + 1, i1[:, 1] - i0[:, 1] + 1
+        cnt = nx_ * ny_
+        box = np.repeat(np.arange(len(a)), cnt)
+        k = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        ci = i0[box, 0] + k // ny_[box]
+        cj = i0[box, 1] + k % ny_[box]
+        return ci * ny + cj, box
+
+    kb, bb = cells(blo, bhi)
+    o = np.argsort(kb, kind="stable")
+    kb, bb = kb[o], bb[o]
+    kr, rr = cells(lo, hi)
+    first = np.searchsorted(kb, kr)
+    cnt = np.searchsorted(kb, kr, "right") - first
+    row = np.repeat(rr, cnt)
+    box = bb[np.repeat(first - np.cumsum(cnt) + cnt, cnt) + np.arange(int(cnt.sum()))]
+    meet = ((lo[row] <= bhi[box]) & (hi[row] >= blo[box])).all(axis=1)
+    out[row[meet]] = True
+    return out
 
 
 def _settle(program: Program, items: list, paths: PathSet, params: Params, tol: float, top: float,
@@ -117,7 +150,7 @@ def _settle(program: Program, items: list, paths: PathSet, params: Params, tol: 
     rise = float(np.clip(max(top, float(np.maximum(p0[ext, 2], p1[ext, 2]).max())) - zq.min(), 0.0, 2.0))
     lin: list = []
     check_moves(p0, p1, ext, trav | (far & ext), params.w, params.tau, params.alpha_deg, -1.0,
-                drags=False, linear=lin, query=query, rise=rise)
+                drags=False, linear=lin, query=query, rise=rise, chunk=2048)   # one grid: big chunks
     if not lin:
         return 0
     qr, br, ts, uq, d, sample = (np.concatenate(x) for x in zip(*lin))

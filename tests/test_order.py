@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sublayer.core import antialias, emit, interference, layers as layers_mod, order, pipeline
+from sublayer.core import antialias, emit, interference, layers as layers_mod, lift, order, pipeline
 from sublayer.core import mesh as mesh_mod
 from sublayer.core.antialias import Params
 from sublayer.core.config import defaults
@@ -305,7 +305,6 @@ def test_the_lift_raises_a_piece_that_would_plough_and_nothing_else():
     # Two parallel lines 0.8 mm apart: the first printed high, the second low beside it. Kept
     # in this order (no reordering), the second ploughs; the lift raises it to the first's
     # height less the tolerance, and leaves the first alone.
-    from sublayer.core import lift
     text = gcode_layer([np.array([[0.0, 0.0], [10.0, 0.0]]), np.array([[10.0, 0.8], [0.0, 0.8]])])
     field = lambda x, y: np.where(y < 0.4, 0.25, -0.1)
     program, (a, b), ps, plan, _, _ = run_layer(text, field, reorder=False)
@@ -353,3 +352,22 @@ def test_the_checker_does_not_depend_on_its_chunking(processed, name):
         got = [check_moves(p0, p1, ext, trav, params.w, params.tau, params.alpha_deg, 0.02, chunk=c)
                for c in (37, 256, 1000)]
         assert len({(g["ploughs"], g["drags"]) for g in got}) == 1
+
+
+_c = st.floats(-30, 30, allow_nan=False, width=32)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(_c, _c, st.floats(0, 40), st.floats(0, 40)), min_size=0, max_size=25),
+       st.lists(st.tuples(_c, _c, st.floats(0, 8), st.floats(0, 8)), min_size=0, max_size=25),
+       st.floats(0.1, 5.0))
+def test_the_lifts_box_test_is_the_brute_force_one(rows, boxes, cell):
+    """lift._boxes_meet (boxes binned into cells) says what testing every pair says."""
+    def arr(bs):
+        a = np.asarray(bs, float).reshape(-1, 4)
+        return a[:, :2], a[:, :2] + a[:, 2:]
+    lo, hi = arr(rows)
+    blo, bhi = arr(boxes)
+    want = ((lo[:, None] <= bhi[None]) & (hi[:, None] >= blo[None])).all(axis=2).any(axis=1) \
+        if len(lo) and len(blo) else np.zeros(len(lo), bool)
+    assert np.array_equal(lift._boxes_meet(lo, hi, blo, bhi, cell), want)
