@@ -203,27 +203,26 @@ class Assembler:
     def pop(self, limit: Optional[int] = None) -> Optional[str]:
         """Next line for the printer, or None (nothing ready, the head layer is processing, or
         the next line is longer than `limit` characters: it stays first in line)."""
-        while self.segments:
-            seg = self.segments[0]
+        segments = self.segments
+        while segments:
+            seg = segments[0]
             if not seg.resolved and not self._try_resolve(seg):
                 return None
-            if seg.lines:
-                if limit is not None and len(seg.lines[0]) > limit:
+            lines = seg.lines
+            if lines:
+                if limit is not None and len(lines[0]) > limit:
                     return None
-                line = seg.lines.popleft()
-                self._consumed(seg)
+                line = lines.popleft()
+                # a layer's original lines are released when its replacement has drained
+                if seg.index is None:
+                    self.buffered -= 1
+                elif not lines:
+                    self.buffered -= len(seg.original)
+                if not lines:
+                    segments.popleft()
                 return line
-            self.segments.popleft()
+            segments.popleft()
         return None
-
-    def _consumed(self, seg: Segment) -> None:
-        # original lines are released as the replacement drains, proportionally
-        if seg.index is None:
-            self.buffered -= 1
-        elif not seg.lines:
-            self.buffered -= len(seg.original)
-        if not seg.lines:
-            self.segments.popleft()
 
     def _try_resolve(self, seg: Segment) -> bool:
         if seg.future.done():

@@ -159,8 +159,11 @@ class HostSide:
             if exc.errno != errno.EIO:
                 log.warning("host read failed: %s", exc.strerror)
             return
-        if not data:
-            return
+        if data:
+            self.feed(data)
+
+    def feed(self, data: bytes) -> None:
+        """Take bytes as read from the host: whole lines are handled, a partial one kept."""
         self.last_rx = time.monotonic()
         if self._inbuf:
             data = self._inbuf + data

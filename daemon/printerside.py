@@ -82,6 +82,7 @@ class PrinterSide:
         self._stale = 0              # resend requests still expected from lines sent before a rewind
         self._rewound_to = -1
         self.max_inflight = 0
+        self.max_inflight_bytes = 0   # most bytes in flight with more than one line (<= rx_buffer)
         self._ok_after_resend: Optional[bool] = None   # detected at the first resend
         self._resend_hold: Optional[asyncio.TimerHandle] = None
         self._inbuf = b""
@@ -211,14 +212,6 @@ class PrinterSide:
         if self.connected:
             self._set_state("halted")
 
-    def _room(self) -> Optional[int]:
-        """Bytes the board can take now; None: nothing in flight, any one line may go."""
-        if not self._inflight:
-            return None
-        if self.rx_buffer <= 0:
-            return 0
-        return self.rx_buffer - self._inflight_bytes
-
     def pump(self) -> None:
         """Send as many lines as the window allows: resends, then immediates, then the job.
 
@@ -240,9 +233,11 @@ class PrinterSide:
                 self._write(cork[0] if len(cork) == 1 else b"".join(cork))
 
     def _fill(self) -> None:
+        inflight, rx = self._inflight, self.rx_buffer
         while True:
-            room = self._room()
-            if room is not None and room <= 0:
+            if not inflight:
+                room = None
+            elif rx <= 0 or (room := rx - self._inflight_bytes) <= 0:
                 return
             if self._rewind:
                 e = self._rewind[0]
@@ -280,11 +275,14 @@ class PrinterSide:
         self._put(e, data)
 
     def _put(self, e: Entry, data: bytes) -> None:
-        e.nbytes = len(data)
-        self._inflight.append(e)
-        self._inflight_bytes += e.nbytes
-        if len(self._inflight) > self.max_inflight:
-            self.max_inflight = len(self._inflight)
+        e.nbytes = n = len(data)
+        inflight = self._inflight
+        inflight.append(e)
+        self._inflight_bytes += n
+        if len(inflight) > self.max_inflight:
+            self.max_inflight = len(inflight)
+        if len(inflight) > 1 and self._inflight_bytes > self.max_inflight_bytes:   # one line may be longer
+            self.max_inflight_bytes = self._inflight_bytes
         if self._cork is not None:
             self._cork.append(data)
         else:

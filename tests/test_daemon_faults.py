@@ -6,12 +6,13 @@ from __future__ import annotations
 import asyncio
 import os
 import sys
+import time
 
 import pytest
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from peers import harness  # noqa: E402
-from peers.host import SerialHost  # noqa: E402
+from peers.host import SerialHost, numbered  # noqa: E402
 from peers.raw_printer import RawPrinter  # noqa: E402
 from sublayer.daemon.assembler import IdentityEngine  # noqa: E402
 
@@ -124,8 +125,42 @@ async def test_character_counting_with_resends(tmp_path):
             await asyncio.sleep(0.1)
             assert d.printer.counters["resends"] >= 4
             assert d.printer.max_inflight > 2
+            # character counting measures each line: the board's buffer never overflows
+            assert 100 < d.printer.max_inflight_bytes <= 128
             host.close()
         assert printer.received == JOB
+
+
+async def test_a_batch_with_a_bad_line_in_the_middle_is_refused_from_there(tmp_path):
+    """Five lines in one write, the third corrupted: the printer gets 1-2, the host is asked for
+    3 (once per refused line, as Marlin does), every line sent gets exactly one ok, and after the
+    resend the printer has 1-5 once each, in order."""
+    cfg = harness.daemon_config(tmp_path)
+    with RawPrinter(cfg["printer"]["port"]) as printer:
+        async with harness.running_daemon(cfg) as d:
+            host = await _start_host(cfg)
+            good = [numbered(n, c) for n, c in enumerate(SMALL + ["G1 X4 Y4"], 1)]
+            host.ser.write(b"".join(good[:2] + [good[2].replace(b"*", b"1*", 1)] + good[3:]))
+            answers = await asyncio.to_thread(_read_oks, host, 5)
+            assert [a for a in answers if a.startswith("Resend")] == ["Resend: 3"] * 3
+            await harness.until(lambda: len(printer.received) >= 2, 5, "lines 1-2")
+            assert printer.received == SMALL[:2]
+            host.ser.write(b"".join(good[2:]))
+            assert len(await asyncio.to_thread(_read_oks, host, 3)) == 3
+            await harness.until(lambda: len(printer.received) >= 5, 5, "all lines")
+            await asyncio.sleep(0.1)
+            assert printer.received == SMALL + ["G1 X4 Y4"] and d.host.owed_oks == 0
+            host.close()
+
+
+def _read_oks(host: SerialHost, n: int) -> list[str]:
+    """Every answer up to the n-th ok."""
+    out, oks = [], 0
+    while oks < n:
+        line = host.readline(time.monotonic() + 5)
+        out.append(line)
+        oks += line.startswith("ok")
+    return out
 
 
 @pytest.mark.parametrize("engine", [False, True])
