@@ -150,7 +150,7 @@ def _settle(program: Program, items: list, paths: PathSet, params: Params, tol: 
     rise = float(np.clip(max(top, float(np.maximum(p0[ext, 2], p1[ext, 2]).max())) - zq.min(), 0.0, 2.0))
     lin: list = []
     check_moves(p0, p1, ext, trav | (far & ext), params.w, params.tau, params.alpha_deg, -1.0,
-                drags=False, linear=lin, query=query, rise=rise, chunk=2048)   # one grid: big chunks
+                drags=False, linear=lin, query=query, rise=rise)
     if not lin:
         return 0
     qr, br, ts, uq, d, sample = (np.concatenate(x) for x in zip(*lin))

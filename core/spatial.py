@@ -183,13 +183,21 @@ class SegmentGrid:
             qi, si = qi[want], si[want]
         if len(qi) == 0:
             return qi, si, np.zeros(0), np.zeros(0)
-        a = self.a[si]
-        ab = self.b[si] - a
-        l2 = np.einsum("ij,ij->i", ab, ab)
-        qq = q[qi]
-        t = np.where(l2 > 1e-18, np.einsum("ij,ij->i", qq - a, ab) / np.maximum(l2, 1e-18), 0.0)
-        t = np.clip(t, 0.0, 1.0)
-        dv = qq - (a + ab * t[:, None])
-        d = np.sqrt(np.einsum("ij,ij->i", dv, dv))
+        # Per coordinate on flat arrays (a gather per term beats (n, 2) rows and einsum).
+        ax, ay, dx, dy, l2 = self._flat()
+        qx, qy = q[:, 0][qi], q[:, 1][qi]
+        ax, ay, dx, dy, l2 = ax[si], ay[si], dx[si], dy[si], l2[si]
+        px, py = qx - ax, qy - ay
+        t = np.where(l2 > 1e-18, (px * dx + py * dy) / np.maximum(l2, 1e-18), 0.0)
+        np.clip(t, 0.0, 1.0, out=t)
+        ex, ey = qx - (ax + dx * t), qy - (ay + dy * t)
+        d = np.sqrt(ex * ex + ey * ey)
         ok = d <= r
         return qi[ok], si[ok], d[ok], t[ok]
+
+    def _flat(self) -> tuple:
+        if getattr(self, "_cols", None) is None:
+            d = self.b - self.a
+            self._cols = (self.a[:, 0].copy(), self.a[:, 1].copy(), d[:, 0].copy(), d[:, 1].copy(),
+                          d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
+        return self._cols
