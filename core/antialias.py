@@ -13,7 +13,7 @@ import numpy as np
 
 from .arcs import arc_polyline
 from .gcode import ARC, MOVE, Program
-from .spatial import PointGrid
+from .spatial import PointGrid, sample_segments
 
 
 @dataclass(frozen=True)
@@ -76,10 +76,34 @@ class PathSet:
     def path(self, p: int) -> slice:
         return slice(int(self.off[p]), int(self.off[p + 1]))
 
-    def raised_points(self) -> tuple[np.ndarray, np.ndarray]:
-        """XY and top Z of the vertices of touched paths that sit above the layer's Z."""
-        mask = np.repeat(self.touched, np.diff(self.off)) & (self.delta > 1e-6)
-        return self.xyz[mask, :2], self.xyz[mask, 2]
+    def raised_samples(self, step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Points every <= step along the segments that touch a raised vertex: XY, top Z and
+        path of each. Along the segments, not only at vertices: a raised run merged back into
+        one long segment still covers all of its length."""
+        nv = len(self.xyz)
+        none = np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.int64)
+        if nv == 0:
+            return none
+        path_of_v = np.repeat(np.arange(len(self)), np.diff(self.off))
+        first = np.zeros(nv, bool)
+        first[self.off[:-1][np.diff(self.off) > 0]] = True
+        raised = self.delta > 1e-6
+        end = np.nonzero(~first & (raised | np.roll(raised, 1)))[0]
+        if len(end) == 0:
+            return none
+        a, b = self.xyz[end - 1], self.xyz[end]
+        pts, seg = sample_segments(a[:, :2], b[:, :2], step)
+        ln = np.linalg.norm(b[:, :2] - a[:, :2], axis=1)
+        t = np.clip(np.linalg.norm(pts - a[seg, :2], axis=1) / np.maximum(ln[seg], 1e-12), 0.0, 1.0)
+        top = a[seg, 2] + (b[seg, 2] - a[seg, 2]) * t
+        return pts, top, path_of_v[end[seg]]
+
+    def raised_points(self, step: float) -> tuple[np.ndarray, np.ndarray]:
+        """XY and top Z of points every <= step along the touched paths where they sit above
+        the layer's Z: what makes the layer above thinner."""
+        pts, top, path = self.raised_samples(step)
+        up = (top > self.z + 1e-6) & self.touched[path]
+        return pts[up], top[up]
 
 
 def empty(z: float, h: float) -> PathSet:

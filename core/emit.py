@@ -89,7 +89,7 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
     for k, it in enumerate(plan.items):
         if it[0] == "path":
             pos_of_path[it[1]] = min(pos_of_path[it[1]], k)
-    beads = travel_mod.Beads.from_paths(pset.xyz, pset.off, pset.delta, pos_of_path, params)
+    beads = travel_mod.Beads.from_paths(pset, pos_of_path, params)
 
     # Lift heights for every source travel of the layer, in one vectorised query.
     travel_need: dict[int, float] = {}

@@ -92,7 +92,7 @@ class Engine:
         printed = plan.paths if plan.paths is not None else ps
         stats.update(t_antialias=t1 - t0, t_order=t2 - t1, t_write=t3 - t2,
                      lines_in=b - a, lines_out=len(lines), e_change=_e_change(program, ps, printed))
-        xy, top = printed.raised_points()
+        xy, top = printed.raised_points(self.params.w / 2)
         below_next = PointGrid(xy, top - z, self.params.w / 2) if len(xy) else None
         return LayerResult(lines, stats, ps), state, below_next
 

@@ -92,25 +92,12 @@ class Beads:
         self.grid = PointGrid(xy, self.top, self.reach) if len(self.top) else None
 
     @classmethod
-    def from_paths(cls, xyz: np.ndarray, off: np.ndarray, delta: np.ndarray, pos_of_path: np.ndarray,
-                   params) -> "Beads":
-        """Segments of raised vertices, resampled every w/2, each tagged with its path's plan
+    def from_paths(cls, ps, pos_of_path: np.ndarray, params) -> "Beads":
+        """The raised beads of a PathSet, sampled every w/2, each tagged with its path's plan
         position (beads of paths printed later do not exist yet for a travel)."""
-        nv = len(xyz)
-        path_of_v = np.repeat(np.arange(len(off) - 1), np.diff(off))
-        first = np.zeros(nv, bool)
-        first[off[:-1][np.diff(off) > 0]] = True
-        raised = delta > 1e-6
-        seg_end = np.nonzero(~first & (raised | np.roll(raised, 1)))[0]
-        if len(seg_end) == 0:
-            return cls(np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.int64), params, 0.0)
-        a3, b3 = xyz[seg_end - 1], xyz[seg_end]
-        pts, seg = sample_segments(a3[:, :2], b3[:, :2], params.w / 2)
-        ln = np.linalg.norm(b3[:, :2] - a3[:, :2], axis=1)
-        t = np.linalg.norm(pts - a3[seg, :2], axis=1) / np.maximum(ln[seg], 1e-12)
-        top = a3[seg, 2] + (b3[seg, 2] - a3[seg, 2]) * np.clip(t, 0, 1)
-        pos = pos_of_path[path_of_v[seg_end[seg]]]
-        return cls(pts, top, pos, params, float(delta.max()) if len(delta) else 0.0)
+        pts, top, path = ps.raised_samples(params.w / 2)
+        rise = float(ps.delta.max()) if len(ps.delta) and len(pts) else 0.0
+        return cls(pts, top, pos_of_path[path], params, rise)
 
     def need(self, starts: np.ndarray, ends: np.ndarray, before: np.ndarray | int) -> np.ndarray:
         """Lowest tip Z at which travels starts[i] -> ends[i] touch none of the beads printed

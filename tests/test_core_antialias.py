@@ -165,11 +165,12 @@ def test_vertices_land_on_the_surface():
 def test_line_count_stays_near_input():
     text, zs = layered_job(0.6, True, 1.0, False)   # lines across the slope
     prog, lay, out, stats = run(text, Params())
-    # Resampling every w would make ~7x; merging back leaves the vertices where the height
-    # bends: the slab's edges and, held, where the covered run ends (one more per line).
-    assert stats["lines_out"] < 2.0 * stats["lines_in"]
+    # Resampling every w would make ~6x; merging back leaves the vertices where the height or
+    # the thickness bends: the slab's edges, where a raised run of the layer below starts and
+    # ends, and, held, where the covered run ends.
+    assert stats["lines_out"] < 2.2 * stats["lines_in"]
     _, _, _, paper = run(text, Params(hold=False))
-    assert paper["lines_out"] < 1.6 * paper["lines_in"]
+    assert paper["lines_out"] < 2.2 * paper["lines_in"]
 
 
 def test_feed_slows_where_height_changes():
@@ -323,3 +324,32 @@ def test_an_arc_out_of_reach_stays_verbatim():
     eng = pipeline.Engine(CASTER, Params(hold=False), dict(defaults()["order"]))
     res, _, _ = eng.layer(prog, a, b, z, h, emit.PrinterState(), None, False)
     assert res.lines == prog.lines[a:b]
+
+
+def test_raised_points_cover_a_merged_raised_run_along_its_length():
+    from sublayer.core.antialias import PathSet
+    xyz = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 1.2], [6.0, 0.0, 1.2], [7.0, 0.0, 1.0], [9.0, 0.0, 1.0]])
+    ps = PathSet(1.0, 0.6, np.array([0]), np.array([4]), np.array([0, 5]), xyz, xyz[:, 2] - 1.0,
+                 np.zeros(5), np.zeros(5), np.array([True]), ["Top solid infill"], {})
+    pts, top = ps.raised_points(0.4)
+    on_run = (pts[:, 0] > 1.0) & (pts[:, 0] < 6.0)
+    assert on_run.sum() >= 12 and np.allclose(top[on_run], 1.2)
+    assert np.diff(np.sort(pts[:, 0])).max() <= 0.4 + 1e-9
+    assert (pts[:, 0] < 7.0 + 1e-9).all()            # nothing where the path is back at the layer's Z
+    ps.touched[:] = False
+    assert len(ps.raised_points(0.4)[0]) == 0
+
+
+@pytest.mark.parametrize("name", ["wedge10", "roof", "dome"])
+def test_material_is_conserved_where_layers_overlap(name, tmp_path):
+    # A raised bead makes the bead above it thinner by as much: the file's filament stays
+    # within 1 % of the slicer's (held top skins raise whole runs by h/2).
+    st = pipeline.process_file(str(ROOT / f"fixtures/gcode/{name}_h0.6_prusa_rel.gcode"),
+                               str(ROOT / f"fixtures/meshes/{name}.stl"), str(tmp_path / "out.gcode"),
+                               check=False)
+    prog = gcode.parse((ROOT / f"fixtures/gcode/{name}_h0.6_prusa_rel.gcode").read_text())
+    out = gcode.parse((tmp_path / "out.gcode").read_text())
+    e_in = prog.de[prog.extruding].sum()
+    e_out = out.de[out.extruding].sum()
+    assert st["vertices_displaced"] > 0
+    assert e_out == pytest.approx(e_in, rel=0.01)
