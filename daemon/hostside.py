@@ -107,10 +107,10 @@ class HostSide:
         self.waiting_answers = max(0, self.waiting_answers - 1)
 
     def _write(self, data: bytes) -> None:
-        self._last_tx = time.monotonic()
-        if self._cork is not None:
+        if self._cork is not None:   # _last_tx is set when the batch is written
             self._cork += data
             return
+        self._last_tx = time.monotonic()
         if self._outbuf:
             self._outbuf += data
         else:
@@ -179,11 +179,18 @@ class HostSide:
         # Answers to this batch of lines go out in one write, after the handler has acted on
         # the whole batch (one write to the printer for all the lines it can take now).
         self.cork()
+        fast, code_of = lineproto.fast_command, lineproto.command_code
         try:
             self.handler.host_batch(True)
             try:
                 for raw in lines:
                     try:
+                        if b"M112" not in raw and len(raw) <= MAX_LINE:
+                            command = fast(raw, self.last_n + 1)
+                            if command is not None:   # the usual well-formed next line
+                                self.last_n += 1
+                                self._accept(command, code_of(command))
+                                continue
                         self.handle_line(raw)
                     except Exception:  # one bad line must never take the daemon down
                         log.exception("host line %r", raw[:80])
@@ -194,15 +201,11 @@ class HostSide:
             self.uncork()
 
     def handle_line(self, raw: bytes) -> None:
+        """One line by the full parser (feed() takes well-formed next lines on a fast path
+        that gives the same result)."""
         if b"M112" in raw and lineproto.has_m112(raw):
             self.handler.host_emergency(raw)
             return
-        if len(raw) <= MAX_LINE:
-            command = lineproto.fast_command(raw, self.last_n + 1)
-            if command is not None:   # the usual well-formed next line: no full parse
-                self.last_n += 1
-                self._accept(command, lineproto.command_code(command))
-                return
         if not raw.strip():
             return
         if len(raw) > MAX_LINE:

@@ -260,7 +260,7 @@ class PrinterSide:
                 cmd, tag = self.source(limit), "job"
                 if cmd is None:
                     return
-            self._send(Entry(None, cmd, tag, 0))
+            self._send(Entry(self._next, cmd, tag, 0))
 
     def _send(self, e: Entry) -> None:
         n = e.number = self._next

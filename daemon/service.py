@@ -183,7 +183,7 @@ class Daemon:
             return True
         if command in self.cancel_markers:
             self._cancel(f"cancel marker {command!r}")
-        if code in MOTION and not self.job["active"]:
+        if not self.job["active"] and code in MOTION:
             self.job["active"] = True
         if self.assembler.accept(command):
             return True
