@@ -685,6 +685,23 @@ def seam_count(starts: np.ndarray, ends: np.ndarray, cost_at: np.ndarray, start_
     """Gaps made by printing paths (starts[i] -> ends[i]) in this order from start_xy: a gap is a
     next start farther than D from the last end; it is new (counted, costing cost_at[i]) unless
     a gap already made is within D."""
+    starts = np.asarray(starts, float).reshape(-1, 2)
+    ends = np.asarray(ends, float).reshape(-1, 2)
+    if len(starts) == 0:
+        return 0, 0.0
+    prev = np.vstack([np.asarray(start_xy, float).reshape(1, 2), ends[:-1]])
+    g = np.nonzero(np.hypot(*(starts - prev).T) > D)[0]
+    if len(g) <= 1500:
+        # Gap k is new unless a point of an earlier gap (its two sides) is within D of it.
+        made = np.empty((2 * len(g), 2))
+        made[0::2], made[1::2] = prev[g], starts[g]
+        near = np.hypot(made[None, :, 0] - starts[g][:, None, 0], made[None, :, 1] - starts[g][:, None, 1]) <= D
+        near &= np.arange(2 * len(g))[None, :] < 2 * np.arange(len(g))[:, None]
+        new = g[~near.any(axis=1)]
+        cost = 0.0
+        for i in new.tolist():
+            cost += float(cost_at[i])
+        return int(len(new)), cost
     made = np.zeros((0, 2))
     cur = np.asarray(start_xy, float)
     n_gaps, cost = 0, 0.0
@@ -788,8 +805,8 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
     def apply(c: float, d: float, j: int, ori: int) -> None:
         placed = st["placed"]
         placed[j] = True
-        for t in succ[j]:
-            st["indeg"][t] -= 1
+        if len(succ[j]):
+            np.subtract.at(st["indeg"], succ[j], 1)
         bumped = []
         if d > D:
             made = [2 * j + ori]
@@ -801,11 +818,8 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
                 bumped.append(start_nb)
             for b in bumped:
                 st["free"][b] += 1
-        lost = 0
-        for t in nbr_nodes[j].tolist():
-            if t != j and not placed[t]:
-                lost += 1
-        lost = 2 * lost
+        nn = nbr_nodes[j]
+        lost = 2 * int(np.count_nonzero((nn != j) & ~placed[nn])) if len(nn) else 0
         undo_log.append((j, st["cur"], c, bumped, lost))
         st["matches"] -= lost
         st["lb"] -= lonely_cost[j]
@@ -816,8 +830,8 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
     def undo() -> None:
         j, cur, c, bumped, lost = undo_log.pop()
         st["placed"][j] = False
-        for t in succ[j]:
-            st["indeg"][t] += 1
+        if len(succ[j]):
+            np.add.at(st["indeg"], succ[j], 1)
         for b in bumped:
             st["free"][b] -= 1
         st["matches"] += lost

@@ -371,3 +371,26 @@ def test_the_lifts_box_test_is_the_brute_force_one(rows, boxes, cell):
     want = ((lo[:, None] <= bhi[None]) & (hi[:, None] >= blo[None])).all(axis=2).any(axis=1) \
         if len(lo) and len(blo) else np.zeros(len(lo), bool)
     assert np.array_equal(lift._boxes_meet(lo, hi, blo, bhi, cell), want)
+
+
+def _seams_by_loop(starts, ends, cost_at, start_xy, D):
+    made, cur, n, cost = [], np.asarray(start_xy, float), 0, 0.0
+    for i in range(len(starts)):
+        s = starts[i]
+        if np.hypot(*(s - cur)) > D:
+            if not made or min(np.hypot(*(m - s)) for m in made) > D:
+                n += 1
+                cost += float(cost_at[i])
+            made += [cur, s]
+        cur = ends[i]
+    return n, cost
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.tuples(_c, _c, _c, _c, st.floats(1, 2)), max_size=30), st.floats(0.5, 20))
+def test_seam_count_is_the_step_by_step_count(paths, D):
+    """The vectorised seam count equals walking the order one path at a time."""
+    a = np.asarray(paths, float).reshape(-1, 5)
+    got = order.seam_count(a[:, :2], a[:, 2:4], a[:, 4], np.zeros(2), D)
+    want = _seams_by_loop(a[:, :2], a[:, 2:4], a[:, 4], np.zeros(2), D)
+    assert got[0] == want[0] and got[1] == pytest.approx(want[1])
