@@ -40,19 +40,20 @@ def surface_height(d: np.ndarray, w: float, tau: float, alpha_deg: float) -> np.
 
 
 def closest_pairs(q: np.ndarray, sa: np.ndarray, sb: np.ndarray, radius: float, step: float = 0.0,
-                  skip: tuple[np.ndarray, np.ndarray] | None = None
+                  skip: tuple[np.ndarray, np.ndarray] | None = None,
+                  only: tuple[np.ndarray, np.ndarray] | None = None
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Every (query, segment) pair whose XY distance is <= radius.
 
     q (Q,2) points; segments sa[i] -> sb[i] (S,2). Returns query index, segment index, the
     distance and the parameter t in [0, 1] of the segment's closest point, sorted by query then
     segment. The segments go into a spatial.SegmentGrid (each candidate pair comes up once);
-    `step` is accepted for older callers and not needed. skip: see SegmentGrid.closest.
+    `step` is accepted for older callers and not needed. skip, only: see SegmentGrid.closest.
     """
     q = np.asarray(q, float).reshape(-1, 2)
     if len(q) == 0 or len(sa) == 0:
         return (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
-    return SegmentGrid(sa, sb, radius).closest(q, skip=skip)
+    return SegmentGrid(sa, sb, radius).closest(q, skip=skip, only=only)
 
 
 def local_nearest(qi: np.ndarray, si: np.ndarray, d: np.ndarray, t: np.ndarray,

@@ -93,7 +93,7 @@ def _turn(ps: PathSet) -> np.ndarray:
 
 def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float, own: float, step: float,
                        ident: np.ndarray | None = None, arc: np.ndarray | None = None, sample: float = 0.0,
-                       keys: tuple[np.ndarray, np.ndarray] | None = None):
+                       keys: tuple[np.ndarray, np.ndarray] | None = None, own_only: bool = False):
     """Pairs (position, segment start vertex, dz, distance) of the samples of `paths` (every
     vertex and every segment's mid-point; a position is a vertex index, +0.5 for a mid-point)
     against the segments of `paths` within e, at the segment's nearest point (local minima of
@@ -103,7 +103,8 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     `own` arc length on the same path are one bead, not neighbours; `ident`/`arc` (per vertex)
     say which original path and where on it a vertex was, when ps holds pieces of paths.
     keys = (as a sample, as a neighbour), one per path of ps: a sample is not paired with a
-    path whose neighbour key equals its own sample key (pairs the caller would drop)."""
+    path whose neighbour key equals its own sample key (pairs the caller would drop); with
+    own_only, a sample is paired with its own path only."""
     off = ps.off
     counts = np.diff(off)[paths]
     z = np.zeros(0, np.int64)
@@ -128,7 +129,8 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     if keys is not None:
         skip = (np.asarray(keys[0])[path_of_v[np.concatenate([verts, segs[rep]])]],
                 np.asarray(keys[1])[path_of_v[segs]])
-    qi, si, d, t = interference.closest_pairs(qxyz[:, :2], xyz[segs, :2], xyz[segs + 1, :2], e, step, skip)
+    only = (path_of_v[np.concatenate([verts, segs[rep]])], path_of_v[segs]) if own_only else None
+    qi, si, d, t = interference.closest_pairs(qxyz[:, :2], xyz[segs, :2], xyz[segs + 1, :2], e, step, skip, only)
     nxt = np.searchsorted(segs, segs + 1)
     nxt_ok = (nxt < len(segs)) & (segs[np.minimum(nxt, len(segs) - 1)] == segs + 1)
     prv = np.searchsorted(segs, segs - 1)
@@ -270,7 +272,8 @@ def self_plough(ps: PathSet, paths: np.ndarray, params: Params, band: float) -> 
         return fwd, bwd
     e = interference.eps(params.w, params.tau, params.alpha_deg, ps.h)
     own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
-    v, g, dz, _, t = interference_pairs(ps, paths, params, e, own, e / 2, sample=params.w / 2)
+    # Only a path's pairs with itself count here.
+    v, g, dz, _, t = interference_pairs(ps, paths, params, e, own, e / 2, sample=params.w / 2, own_only=True)
     path_of_v = np.repeat(np.arange(len(ps)), np.diff(ps.off))
     pv = path_of_v[np.floor(v).astype(np.int64)]
     same = pv == path_of_v[g]

@@ -95,7 +95,8 @@ class SegmentGrid:
 
     A segment is registered column by column: in the column's strip, the cells between the
     lowest and highest Y of the part of the segment within r of the strip, widened by r. Cells
-    are a fraction of r wide, which keeps the candidates close to the segment's true reach.
+    are 3/4 r wide: smaller cells keep the candidates closer to the true reach but cost more
+    registrations (measured on the Kitten job, 1/2 to 1 r are within 15%).
     """
 
     def __init__(self, a: np.ndarray, b: np.ndarray, radius: float, cell: float | None = None,
@@ -106,7 +107,7 @@ class SegmentGrid:
         # Registered a hair wider than the radius: a pair at exactly r is never lost to rounding.
         r = self.radius * (1 + 1e-9) + 1e-12
         S = len(self.a)
-        c = max(float(cell) if cell else r / 2.0, 1e-6)
+        c = max(float(cell) if cell else 0.75 * r, 1e-6)
         if S == 0:
             self.cell, self.origin, self.shape = c, np.zeros(2), (1, 1)
             self.seg, self.starts = np.zeros(0, np.int64), np.zeros(2, np.int64)
@@ -165,13 +166,15 @@ class SegmentGrid:
         return qi, si
 
     def closest(self, q: np.ndarray, radius: float | None = None,
-                skip: tuple[np.ndarray, np.ndarray] | None = None, segs: np.ndarray | None = None
+                skip: tuple[np.ndarray, np.ndarray] | None = None, segs: np.ndarray | None = None,
+                only: tuple[np.ndarray, np.ndarray] | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Every (query, segment) pair whose XY distance is <= radius (<= the grid's): query
         index, segment index, distance and the parameter t in [0, 1] of the segment's closest
         point, sorted by query then segment. skip = (key per query, key per segment): pairs
         whose two keys are equal are not wanted (left out before any distance is taken); segs
-        (a mask over the segments) limits the pairs to those segments."""
+        (a mask over the segments) limits the pairs to those segments; only = (key per query,
+        key per segment) keeps the pairs whose keys are equal."""
         r = self.radius if radius is None else float(radius)
         q = np.asarray(q, float).reshape(-1, 2)
         qi, si = self.candidates(q)
@@ -180,6 +183,9 @@ class SegmentGrid:
             qi, si = qi[want], si[want]
         if segs is not None and len(qi):
             want = np.asarray(segs, bool)[si]
+            qi, si = qi[want], si[want]
+        if only is not None and len(qi):
+            want = np.asarray(only[0])[qi] == np.asarray(only[1])[si]
             qi, si = qi[want], si[want]
         if len(qi) == 0:
             return qi, si, np.zeros(0), np.zeros(0)
