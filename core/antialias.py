@@ -116,12 +116,15 @@ def empty(z: float, h: float) -> PathSet:
 
 def _hold_covered(xyz: np.ndarray, off: np.ndarray, top: np.ndarray, delta: np.ndarray, caster,
                   z: float, hi: float, h: float, top_nz: float) -> np.ndarray:
-    """Vertices of a top-surface path (one with a vertex on the surface) whose surface is above
-    the slab, within the next layer's reach, are held at the slab's top instead of dropping
-    back to the layer's Z (the paper leaves them). The next layer covers them and is thinner
-    there (overlap reduction), so the material is the same; but a path that rises to the slab's
-    top and stays there has heights that never fall across the crest, and neighbouring lines of
-    a top skin can then be printed in order without cutting each of them where the drop was."""
+    """Where a path leaves the surface upward (the surface rises above the slab, within the
+    next layer's reach), the run of vertices from there on is held at the slab's top instead of
+    dropping back to the layer's Z (the paper leaves them). The next layer covers that run and
+    is thinner over it (overlap reduction), so the material is the same; but a path that rises
+    to the slab's top and stays there has heights that never fall across the crest, and
+    neighbouring lines of a top skin can then be printed in order without cutting each of them
+    where the drop was. Only runs that continue the surface along the path are held: an island
+    under the next layer would make two drops instead of none."""
+    nv = len(xyz)
     path_of_v = np.repeat(np.arange(len(off) - 1), np.diff(off))
     on_top = np.zeros(len(off) - 1, bool)
     on_top[path_of_v[top]] = True
@@ -129,9 +132,25 @@ def _hold_covered(xyz: np.ndarray, off: np.ndarray, top: np.ndarray, delta: np.n
     if len(cand) == 0:
         return delta
     dz, nz, hit = caster.nearest(xyz[cand, :2], np.full(len(cand), z), hi, hi + h)
-    above = hit & (nz > top_nz)
+    cov = np.zeros(nv, bool)
+    cov[cand[hit & (nz > top_nz)]] = True
+    # Runs of covered vertices along a path, and whether a surface vertex borders each.
+    same_prev = np.zeros(nv, bool)
+    same_prev[1:] = path_of_v[1:] == path_of_v[:-1]
+    start = cov & ~(same_prev & np.roll(cov, 1))
+    run = np.cumsum(start) - 1
+    idx = np.nonzero(cov)[0]
+    if len(idx) == 0:
+        return delta
+    n_runs = int(run[idx].max()) + 1
+    left = idx - 1
+    right = idx + 1
+    by_left = (left >= 0) & same_prev[idx] & top[np.maximum(left, 0)]
+    by_right = (right < nv) & np.concatenate([same_prev[1:], [False]])[idx] & top[np.minimum(right, nv - 1)]
+    bordered = np.zeros(n_runs, bool)
+    np.logical_or.at(bordered, run[idx], by_left | by_right)
     out = delta.copy()
-    out[cand[above]] = hi
+    out[idx[bordered[run[idx]]]] = hi
     return out
 
 

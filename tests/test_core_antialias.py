@@ -223,6 +223,25 @@ def test_a_top_surface_path_holds_the_slab_top_where_the_surface_rises_above_it(
     assert np.allclose(dh[xh > 8.7], 0.0)
 
 
+def test_only_the_run_that_leaves_the_surface_is_held_not_an_island_beyond():
+    # Up the slope from the surface (x 4) to deep under the next layer (x 10), then back to x 7:
+    # the way up is held where covered; the way back is covered too for x < 8.5, but cut off
+    # from the surface by the deep part, so it stays at the layer's Z.
+    path = np.array([[4.0, 3.0], [10.0, 3.0], [10.0, 6.0], [7.0, 6.0]])
+    prog, a, b, z, h = _one_path_layer(path)
+    lo, hi = Params().delta_bounds(h)
+    ps = antialias.displace(prog, a, b, z, h, CASTER, Params(hold=True))
+    x, y, d = ps.xyz[:, 0], ps.xyz[:, 1], ps.delta
+
+    def along(y0, xs):                       # the path's displacement over x on the line y = y0
+        on = np.abs(y - y0) < 1e-6
+        o = np.argsort(x[on])
+        return np.interp(xs, x[on][o], d[on][o])
+
+    assert np.allclose(along(3.0, np.linspace(5.6, 7.6, 11)), hi)   # between the ramps in and out
+    assert np.allclose(along(6.0, np.linspace(7.05, 8.4, 9)), 0.0)
+
+
 def test_a_path_that_never_meets_the_surface_is_not_held():
     path = np.array([[5.6, 3.0], [8.0, 3.0], [8.0, 6.0], [5.6, 6.0]])   # covered everywhere
     prog, a, b, z, h = _one_path_layer(path)
