@@ -168,49 +168,66 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
         q, row_of, tq = _samples(p0[rows], p1[rows], step)
         res[f"{name}_samples"] = int(len(q))
         line_of = rows[row_of]
-        for c_start in range(0, len(q), chunk):
-            c0, c1 = c_start, min(len(q), c_start + chunk)
-            hi = int(np.searchsorted(ei, line_of[c1 - 1]))
-            lo = max(0, int(np.searchsorted(ei, line_of[c0])) - lookback)
-            while True:
-                # Queries printed before every candidate bead cannot plough one: drop them
-                # (a chunk across a layer change), and the beads their low tips let in.
-                zmin = q[c0:c1, 2].min()
-                cand = lo + np.nonzero(btop[lo:hi] > zmin + tol)[0]
+        def _batches():
+            """(c0, c1, query, bead, distance, t) of the pairs of queries q[c0:c1]: chunk by
+            chunk, each against the earlier beads its tips could be under; or, with one grid
+            and every bead above every tip less tol (the lift's settle), all the samples at
+            once with each pair held to its chunk's beads: the same pairs, not a pass a chunk."""
+            n = len(q)
+            if whole is not None and len(ei) <= lookback and btop.min() > q[:, 2].max() + tol:
+                last = np.minimum(np.arange(0, n, chunk) + chunk, n) - 1
+                hi_k = np.searchsorted(ei, line_of[last])
+                qi, si, d, ts = whole.closest(q[:, :2], (tau + w) / 2.0 + rise * cot + 1e-6)
+                ok = si < hi_k[qi // chunk]
+                yield 0, n, qi[ok], si[ok], d[ok], ts[ok]
+                return
+            for c_start in range(0, n, chunk):
+                c0, c1 = c_start, min(len(q), c_start + chunk)
+                hi = int(np.searchsorted(ei, line_of[c1 - 1]))
+                lo = max(0, int(np.searchsorted(ei, line_of[c0])) - lookback)
+                while True:
+                    # Queries printed before every candidate bead cannot plough one: drop them
+                    # (a chunk across a layer change), and the beads their low tips let in.
+                    zmin = q[c0:c1, 2].min()
+                    cand = lo + np.nonzero(btop[lo:hi] > zmin + tol)[0]
+                    if len(cand) == 0:
+                        break
+                    skip = int(np.searchsorted(line_of[c0:c1], ei[cand[0]], "right"))
+                    if skip == 0:
+                        break
+                    c0 += skip
+                    if c0 >= c1:
+                        cand = cand[:0]
+                        break
                 if len(cand) == 0:
-                    break
-                skip = int(np.searchsorted(line_of[c0:c1], ei[cand[0]], "right"))
-                if skip == 0:
-                    break
-                c0 += skip
-                if c0 >= c1:
-                    cand = cand[:0]
-                    break
-            if len(cand) == 0:
-                continue
-            # A candidate's neighbours along its strand, however low, let local_nearest see
-            # where the strand's nearest point really is (else the count depends on chunking).
-            nb = np.concatenate([prev_seg[cand], next_seg[cand]])
-            nb = nb[(nb >= 0) & (nb < hi)]
-            cand = np.union1d(cand, nb)
+                    continue
+                # A candidate's neighbours along its strand, however low, let local_nearest see
+                # where the strand's nearest point really is (else the count depends on chunking).
+                nb = np.concatenate([prev_seg[cand], next_seg[cand]])
+                nb = nb[(nb >= 0) & (nb < hi)]
+                cand = np.union1d(cand, nb)
+                cq = q[c0:c1]
+                up = min(float(btop[cand].max() - zmin), 2.0) if rise is None else rise
+                reach = (tau + w) / 2.0 + up * cot + 1e-6
+                # Beads whose box is beyond reach of the chunk's box have no pairs: leave them out
+                # before the grid is built (the lookback holds thousands of rows).
+                qlo = cq[:, :2].min(axis=0) - reach
+                qhi = cq[:, :2].max(axis=0) + reach
+                cand = cand[(slo[cand] <= qhi).all(axis=1) & (shi[cand] >= qlo).all(axis=1)]
+                if len(cand) == 0:
+                    continue
+                if whole is not None:
+                    mask = np.zeros(len(ei), bool)
+                    mask[cand] = True
+                    qi, si, d, ts = whole.closest(cq[:, :2], reach, segs=mask)
+                else:
+                    qi, ci, d, ts = closest_pairs(cq[:, :2], p0[ei[cand], :2], p1[ei[cand], :2], reach, step)
+                    si = cand[ci]
+                yield c0, c1, qi, si, d, ts
+
+        for c0, c1, qi, si, d, ts in _batches():
             cq = q[c0:c1]
             cl = line_of[c0:c1]
-            up = min(float(btop[cand].max() - zmin), 2.0) if rise is None else rise
-            reach = (tau + w) / 2.0 + up * cot + 1e-6
-            # Beads whose box is beyond reach of the chunk's box have no pairs: leave them out
-            # before the grid is built (the lookback holds thousands of rows).
-            qlo = cq[:, :2].min(axis=0) - reach
-            qhi = cq[:, :2].max(axis=0) + reach
-            cand = cand[(slo[cand] <= qhi).all(axis=1) & (shi[cand] >= qlo).all(axis=1)]
-            if len(cand) == 0:
-                continue
-            if whole is not None:
-                mask = np.zeros(len(ei), bool)
-                mask[cand] = True
-                qi, si, d, ts = whole.closest(cq[:, :2], reach, segs=mask)
-            else:
-                qi, ci, d, ts = closest_pairs(cq[:, :2], p0[ei[cand], :2], p1[ei[cand], :2], reach, step)
-                si = cand[ci]
             keep = ei[si] < cl[qi]
             keep &= local_nearest(qi, si, d, ts, prev_seg, next_seg)
             if name == "ext":
