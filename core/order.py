@@ -731,6 +731,24 @@ class SearchResult:
     complete: bool         # the whole tree was searched (or pruned): the order is optimal
 
 
+def _first_by(c: np.ndarray, d: np.ndarray, nodes: np.ndarray, limit: int) -> np.ndarray:
+    """np.lexsort((nodes, d, c))[:limit] (by c, then d, then node, then position) without
+    sorting everything: only what can be among the first `limit` is sorted."""
+    if len(c) <= max(limit, 16):
+        return np.lexsort((nodes, d, c))[:limit]
+    # The first `limit` have c no larger than the limit-th smallest c; of those tied at that
+    # value, d no larger than the limit-th smallest of their d.
+    c_cut = np.partition(c, limit - 1)[limit - 1]
+    idx = np.nonzero(c <= c_cut)[0]
+    if len(idx) > limit:
+        tie = c[idx] == c_cut
+        dt = d[idx[tie]]
+        if len(dt) > limit:
+            d_cut = np.partition(dt, limit - 1)[limit - 1]
+            idx = idx[~tie | (d[idx] <= d_cut)]
+    return idx[np.lexsort((nodes[idx], d[idx], c[idx]))[:limit]]
+
+
 def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: np.ndarray,
            src: np.ndarray, dst: np.ndarray, start_xy: np.ndarray, made0: np.ndarray, D: float,
            budget_s: float, clock: Callable[[], float] = time.perf_counter,
@@ -802,7 +820,7 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
             d = np.hypot(*(ends[k] - ends[cur]).T)
         c = np.where((d <= D) | (st["free"][k] > 0), 0.0, g_flat[k])
         nodes = k >> 1
-        take = np.lexsort((nodes, d, c))[:limit]
+        take = _first_by(c, d, nodes, limit)
         return [(float(c[i]), float(d[i]), int(nodes[i]), int(k[i] & 1)) for i in take.tolist()]
 
     def apply(c: float, d: float, j: int, ori: int) -> None:
