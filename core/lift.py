@@ -70,7 +70,8 @@ def layer_moves(program: Program, items: list, paths: PathSet) -> tuple:
 
 def near_rows(p0: np.ndarray, p1: np.ndarray, mine: np.ndarray, r: float) -> np.ndarray:
     """Rows whose XY box comes within r of the box of a run of `mine` rows (the pieces: the
-    only lines a piece can plough or be ploughed by; or the rows just lifted)."""
+    only lines a piece can plough or be ploughed by; or the rows just lifted), and some up to
+    r/3 beyond (the boxes are compared on a grid of r/4 cells)."""
     keep = mine.copy()
     if not mine.any() or mine.all():
         return keep
@@ -85,45 +86,40 @@ def near_rows(p0: np.ndarray, p1: np.ndarray, mine: np.ndarray, r: float) -> np.
     blo = np.minimum.reduceat(lo[m_idx], first, axis=0) - r
     bhi = np.maximum.reduceat(hi[m_idx], first, axis=0) + r
     other = np.nonzero(~mine)[0]
-    hit = _boxes_meet(lo[other], hi[other], blo, bhi, r)
+    hit = _boxes_meet(lo[other], hi[other], blo, bhi, r / 4)
     keep[other[hit]] = True
     return keep
 
 
 def _boxes_meet(lo: np.ndarray, hi: np.ndarray, blo: np.ndarray, bhi: np.ndarray, cell: float) -> np.ndarray:
-    """For each box [lo, hi], whether it overlaps any of the boxes [blo, bhi]: both sets put
-    into the cells of a grid (cell size `cell`), exact tests only where they share a cell."""
+    """For each box [lo, hi], whether it overlaps a grid cell (size `cell`) that one of the
+    boxes [blo, bhi] overlaps: every box that truly overlaps one is found, and none farther
+    than a cell's diagonal. The boxes are painted into the grid and every box looked up in
+    it through summed-area tables (O(1) per box, however large)."""
     n = len(lo)
-    out = np.zeros(n, bool)
     if n == 0 or len(blo) == 0:
-        return out
+        return np.zeros(n, bool)
     origin = np.minimum(lo.min(axis=0), blo.min(axis=0))
     top = np.maximum(hi.max(axis=0), bhi.max(axis=0))
     c = max(cell, float(np.sqrt(np.prod(top - origin + 1e-9) / (1 << 20))), 1e-6)
-    ny = int((top[1] - origin[1]) // c) + 1
+    nx, ny = (np.floor((top - origin) / c).astype(np.int64) + 1).tolist()
 
-    def cells(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        i0 = np.floor((a - origin) / c).astype(np.int64)
-        i1 = np.floor((b - origin) / c).astype(np.int64)
-        nx_, ny_ = i1[:, 0] - i0[:, 0] + 1, i1[:, 1] - i0[:, 1] + 1
-        cnt = nx_ * ny_
-        box = np.repeat(np.arange(len(a)), cnt)
-        k = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-        ci = i0[box, 0] + k // ny_[box]
-        cj = i0[box, 1] + k % ny_[box]
-        return ci * ny + cj, box
+    def span(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return np.floor((a - origin) / c).astype(np.int64), np.floor((b - origin) / c).astype(np.int64)
 
-    kb, bb = cells(blo, bhi)
-    o = np.argsort(kb, kind="stable")
-    kb, bb = kb[o], bb[o]
-    kr, rr = cells(lo, hi)
-    first = np.searchsorted(kb, kr)
-    cnt = np.searchsorted(kb, kr, "right") - first
-    row = np.repeat(rr, cnt)
-    box = bb[np.repeat(first - np.cumsum(cnt) + cnt, cnt) + np.arange(int(cnt.sum()))]
-    meet = ((lo[row] <= bhi[box]) & (hi[row] >= blo[box])).all(axis=1)
-    out[row[meet]] = True
-    return out
+    i0, i1 = span(blo, bhi)
+    paint = np.zeros((nx + 1, ny + 1), np.int64)
+    np.add.at(paint, (i0[:, 0], i0[:, 1]), 1)
+    np.add.at(paint, (i1[:, 0] + 1, i0[:, 1]), -1)
+    np.add.at(paint, (i0[:, 0], i1[:, 1] + 1), -1)
+    np.add.at(paint, (i1[:, 0] + 1, i1[:, 1] + 1), 1)
+    covered = (paint.cumsum(axis=0).cumsum(axis=1)[:nx, :ny] > 0).astype(np.int64)
+    area = np.zeros((nx + 1, ny + 1), np.int64)
+    area[1:, 1:] = covered.cumsum(axis=0).cumsum(axis=1)
+    j0, j1 = span(lo, hi)
+    hits = area[j1[:, 0] + 1, j1[:, 1] + 1] - area[j0[:, 0], j1[:, 1] + 1] - area[j1[:, 0] + 1, j0[:, 1]] \
+        + area[j0[:, 0], j0[:, 1]]
+    return hits > 0
 
 
 def _settle(program: Program, items: list, paths: PathSet, params: Params, tol: float, top: float,

@@ -362,15 +362,21 @@ _c = st.floats(-30, 30, allow_nan=False, width=32)
        st.lists(st.tuples(_c, _c, st.floats(0, 8), st.floats(0, 8)), min_size=0, max_size=25),
        st.floats(0.1, 5.0))
 def test_the_lifts_box_test_is_the_brute_force_one(rows, boxes, cell):
-    """lift._boxes_meet (boxes binned into cells) says what testing every pair says."""
+    """lift._boxes_meet (boxes painted on a grid) finds every box that overlaps one, and none
+    farther than a cell's diagonal."""
     def arr(bs):
         a = np.asarray(bs, float).reshape(-1, 4)
         return a[:, :2], a[:, :2] + a[:, 2:]
+
+    def meet(lo, hi, blo, bhi):
+        return ((lo[:, None] <= bhi[None]) & (hi[:, None] >= blo[None])).all(axis=2).any(axis=1) \
+            if len(lo) and len(blo) else np.zeros(len(lo), bool)
     lo, hi = arr(rows)
     blo, bhi = arr(boxes)
-    want = ((lo[:, None] <= bhi[None]) & (hi[:, None] >= blo[None])).all(axis=2).any(axis=1) \
-        if len(lo) and len(blo) else np.zeros(len(lo), bool)
-    assert np.array_equal(lift._boxes_meet(lo, hi, blo, bhi, cell), want)
+    got = lift._boxes_meet(lo, hi, blo, bhi, cell)
+    assert not (meet(lo, hi, blo, bhi) & ~got).any()
+    slop = cell * 1.01
+    assert not (got & ~meet(lo, hi, blo - slop, bhi + slop)).any()
 
 
 def _seams_by_loop(starts, ends, cost_at, start_xy, D):
