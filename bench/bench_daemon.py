@@ -3,8 +3,13 @@ M112 latency with a full buffer, and the daemon's memory with a 225k-triangle me
 
 Host, daemon and printer are three processes on real ptys, as in production. The printer
 answers `ok` at once (a trivial instant-ok board), so the figure is the daemon's own ceiling.
+Next to direct (host on the board's pty) and the daemon, a bare Python relay (`bare_relay`, the
+least a checking hop does) runs in the same rounds: what any Python process in the middle costs
+on this machine. The CPU time per line of the process in the middle is read from /proc, a figure
+that other jobs' load moves much less than lines/s.
 
-    .venv/bin/python bench/bench_daemon.py [--lines 20000] [--trials 10]
+    .venv/bin/python bench/bench_daemon.py [--lines 20000] [--trials 10] [--rounds 3]
+    .venv/bin/python bench/bench_daemon.py --only-throughput
 """
 from __future__ import annotations
 
@@ -173,31 +178,200 @@ def vm(pid: int, key: str) -> float:
     return float("nan")
 
 
-def throughput(n: int) -> dict:
-    """Lines/s: direct, through the daemon ping-pong, and with character counting to the board.
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far (from /proc), robust to other jobs' load."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
-    Direct and daemon runs alternate (twice each) so a burst of load elsewhere on the machine
-    hits both; the best of each is kept."""
+
+class BareRelay:
+    """The least a checking hop must do, as a reference for what a Python process in the middle
+    costs on this machine: verify each host line's checksum, renumber it for the board, one line
+    in flight to the board and one waiting, an ok to the host when there is room. Not a usable
+    daemon (no resends, immediates, M112, back-pressure beyond one line)."""
+
+    def __init__(self, write_host, write_board) -> None:
+        from collections import deque
+        from sublayer.daemon.lineproto import checksum
+        self.checksum, self.write_host, self.write_board = checksum, write_host, write_board
+        self.queue: deque = deque()
+        self.busy, self.n, self.owed, self.inbuf = True, 1, 0, b""
+
+    def pump(self) -> None:
+        if not self.busy and self.queue:
+            body = b"N%d %s" % (self.n, self.queue.popleft())
+            self.n += 1
+            self.write_board(b"%s*%d\n" % (body, self.checksum(body)))
+            self.busy = True
+
+    def on_host(self, data: bytes) -> None:
+        lines = (self.inbuf + data).split(b"\n")
+        self.inbuf = lines.pop()
+        oks = 0
+        for line in lines:
+            star = line.rfind(b"*")
+            if star < 0 or int(line[star + 1:]) != self.checksum(line[:star]):
+                continue   # the bench's host never sends a bad line
+            if line.startswith(b"N0 M110"):
+                oks += 1
+                continue
+            self.queue.append(line[line.find(b" ") + 1:star])
+            if len(self.queue) <= 1:
+                oks += 1
+            else:
+                self.owed += 1
+        self.pump()
+        if oks:
+            self.write_host(b"ok\n" * oks)
+
+    def on_board(self, data: bytes) -> None:
+        if data.count(b"ok"):
+            self.busy = False
+            self.pump()
+            if self.owed and len(self.queue) <= 1:
+                self.owed -= 1
+                self.write_host(b"ok\n")
+
+
+def bare_relay(board: str, link: str, ready) -> None:
+    """BareRelay between a pty of its own (at `link`) and the board, on one asyncio loop."""
+    master, slave = os.openpty()
+    tty.setraw(master)
+    tty.setraw(slave)
+    os.set_blocking(master, False)
+    os.symlink(os.ttyname(slave), link)
+    fd = os.open(board, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    tty.setraw(fd)
+    relay = BareRelay(lambda d: os.write(master, d), lambda d: os.write(fd, d))
+    os.write(fd, b"M110 N0\n")
+
+    async def main() -> None:
+        loop = asyncio.get_running_loop()
+        loop.add_reader(master, lambda: relay.on_host(os.read(master, 65536)))
+        loop.add_reader(fd, lambda: relay.on_board(os.read(fd, 4096)))
+        ready.set()
+        await asyncio.Event().wait()
+
+    asyncio.run(main())
+
+
+class _NoIO:
+    """Stands in for the `os` module of hostside/printerside: reads come from queues, writes
+    are counted, everything else is the real os."""
+
+    def __init__(self) -> None:
+        from collections import defaultdict, deque
+        self.reads: dict = defaultdict(deque)
+        self.written: dict = defaultdict(int)
+
+    def read(self, fd: int, n: int) -> bytes:
+        return self.reads[fd].popleft()
+
+    def write(self, fd: int, data: bytes) -> int:
+        self.written[fd] += bytes(data).count(b"\n")
+        return len(data)
+
+    def __getattr__(self, name: str):
+        return getattr(os, name)
+
+
+def python_per_line(n: int, window: int, rounds: int = 3) -> dict:
+    """CPU us per line of the daemon's own pass-through code, and of BareRelay's, with the pty
+    reads and writes replaced by in-memory queues: no syscalls, no event loop, no other process
+    (best of `rounds`). The host sends `window` lines per read, the board answers each batch in
+    one read. The figure to watch when changing the hot path: other jobs hardly move it."""
+    from sublayer.daemon import hostside, printerside
+    from sublayer.daemon.service import Daemon
+    data = [numbered(k, c) for k, c in enumerate(job(n), 1)]
+    chunks = [b"".join(data[i:i + window]) for i in range(0, len(data), window)]
+
+    async def daemon_round(tmp: str) -> float:
+        d = Daemon(daemon_config(tmp, printer={"rx_buffer": 1024 if window > 1 else 0}), printer="/nonexistent")
+        await d.start()
+        io = _NoIO()
+        hostside.os = printerside.os = io
+        try:
+            p, h = d.printer, d.host
+            p._fd, p.state = -2, "operational"   # as if the board had answered the hello
+            t0 = time.process_time()
+            for chunk in chunks:
+                io.reads[h.link.master].append(chunk)
+                h._on_readable()
+                while p._inflight:
+                    io.reads[-2].append(b"ok\n" * len(p._inflight))
+                    p._on_readable()
+            took = time.process_time() - t0
+            assert io.written[-2] == len(data) and p.counters["acked"] == len(data)
+            p._fd = None
+        finally:
+            hostside.os = printerside.os = os
+            await d.stop()
+        return took / len(data) * 1e6
+
+    def relay_round() -> float:
+        board: list = []
+        relay = BareRelay(lambda d: None, board.append)
+        relay.busy = False
+        t0 = time.process_time()
+        for chunk in chunks:
+            relay.on_host(chunk)
+            while board:
+                board.clear()
+                relay.on_board(b"ok\n")
+        return (time.process_time() - t0) / len(data) * 1e6
+
+    daemon_us = []
+    for _ in range(rounds):
+        with tempfile.TemporaryDirectory() as tmp:
+            daemon_us.append(asyncio.run(daemon_round(tmp)))
+    return {"daemon": min(daemon_us), "relay": min(relay_round() for _ in range(rounds))}
+
+
+def start_relay(tmp: str):
+    ready = mp.Event()
+    link = os.path.join(tmp, "relay")
+    p = mp.Process(target=bare_relay, args=(os.path.join(tmp, "printer"), link, ready), daemon=True)
+    p.start()
+    ready.wait(10)
+    time.sleep(0.2)   # the board's ok to the relay's M110
+    return p, link
+
+
+THROUGHPUT_RUNS = (   # key, what sits between host and board, host window, printer.rx_buffer
+    ("direct", None, 1, 0), ("daemon", "daemon", 1, 0), ("relay", "relay", 1, 0),
+    ("direct_w8", None, 8, 0), ("daemon_w8", "daemon", 8, 128), ("daemon_w8_rx1k", "daemon", 8, 1024))
+
+
+def throughput(n: int, rounds: int = 3) -> dict:
+    """Lines/s of each run in THROUGHPUT_RUNS, and CPU s per line of the process in the middle.
+
+    Every round runs each configuration once, in turn, with the same host and board processes'
+    code, so a burst of load elsewhere on the machine hits all of them; each key gets a list of
+    (lines/s, CPU us per line of the daemon or relay, or None for direct)."""
     lines = job(n)
-    out = {"direct": 0.0, "daemon": 0.0, "direct_w8": 0.0, "daemon_w8": 0.0}
+    out: dict = {key: [] for key, *_ in THROUGHPUT_RUNS}
     with tempfile.TemporaryDirectory() as tmp:
         printer, _ = start_printer(tmp)
-        for _ in range(3):
-            for key, rx, window in (("direct", None, 1), ("daemon", 0, 1),
-                                    ("direct_w8", None, 8), ("daemon_w8", 128, 8)):
-                if rx is None:
-                    host = Host(os.path.join(tmp, "printer"))
-                    out[key] = max(out[key], host.run(lines, window))
-                    host.close()
-                    continue
+        for _ in range(rounds):
+            for key, middle, window, rx in THROUGHPUT_RUNS:
+                proc, path = None, os.path.join(tmp, "printer")
                 sub = tempfile.mkdtemp(dir=tmp)
-                os.symlink(os.path.join(tmp, "printer"), os.path.join(sub, "printer"))
-                daemon, link = start_daemon(sub, rx_buffer=rx)
-                host = Host(link)
-                out[key] = max(out[key], host.run(lines, window))
+                if middle == "daemon":
+                    os.symlink(os.path.join(tmp, "printer"), os.path.join(sub, "printer"))
+                    proc, path = start_daemon(sub, rx_buffer=rx)
+                elif middle == "relay":
+                    os.symlink(os.path.join(tmp, "printer"), os.path.join(sub, "printer"))
+                    proc, path = start_relay(sub)
+                host = Host(path)
+                c0 = cpu_seconds(proc.pid) if proc else 0.0
+                rate = host.run(lines, window)
+                cpu = (cpu_seconds(proc.pid) - c0) / n * 1e6 if proc else None
+                out[key].append((rate, cpu))
                 host.close()
-                daemon.terminate()
-                daemon.join()
+                if proc:
+                    proc.terminate()
+                    proc.join()
         printer.terminate()
     return out
 
@@ -327,19 +501,21 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--lines", type=int, default=20000)
     ap.add_argument("--trials", type=int, default=10)
+    ap.add_argument("--rounds", type=int, default=3, help="alternating throughput rounds")
+    ap.add_argument("--only-throughput", action="store_true")
+    ap.add_argument("--only-python", action="store_true", help="the load-robust Python-per-line figure only")
     ap.add_argument("--only-kitten", action="store_true")
     args = ap.parse_args()
     kitten = (os.path.join(ROOT, "bench", "out", "kitten60_h0.4_n0.6_prusa.gcode"),
               os.path.join(ROOT, "bench", "out", "kitten60.stl"))
     if args.only_kitten:
         return print_kitten(kitten)
-    t = throughput(args.lines)
-    print(f"pass-through, {args.lines} lines, instant-ok printer (best of 3, alternating runs):")
-    print(f"  ping-pong host (OctoPrint), direct pty pair     {t['direct']:9.0f} lines/s")
-    print(f"  ping-pong host through the daemon               {t['daemon']:9.0f} lines/s   ratio {t['daemon'] / t['direct']:.2f}")
-    print(f"  8 lines in flight, direct pty pair              {t['direct_w8']:9.0f} lines/s")
-    print(f"  8 lines in flight through the daemon (rx 128)   {t['daemon_w8']:9.0f} lines/s   ratio "
-          f"{t['daemon_w8'] / t['direct_w8']:.2f}   (targets >= 5000 lines/s, >= 0.8)")
+    if args.only_throughput:
+        return print_throughput(throughput(args.lines, args.rounds), args.lines, args.rounds)
+    if args.only_python:
+        return print_python(args.lines)
+    print_throughput(throughput(args.lines, args.rounds), args.lines, args.rounds)
+    print_python(args.lines)
     vd, vv = vp_ratio(args.lines // 2)
     print(f"ping-pong host to OctoPrint's Virtual Printer, {args.lines // 2} lines:")
     print(f"  direct                {vd:7.0f} lines/s")
@@ -352,6 +528,44 @@ def main() -> None:
     print(f"daemon memory with {mesh} loaded, after 5000 lines: RSS {mem['rss_mb']:.0f} MB, "
           f"peak {mem['peak_mb']:.0f} MB  (target < 250 MB)")
     print_kitten(kitten)
+
+
+def print_throughput(t: dict, n: int, rounds: int) -> None:
+    def best(key: str) -> float:
+        return max(r for r, _ in t[key])
+
+    def spread(key: str) -> str:
+        rates = sorted(r for r, _ in t[key])
+        return f"{rates[0]:7.0f}-{rates[-1]:7.0f}"
+
+    def cpu(key: str) -> str:
+        c = sorted(c for _, c in t[key])
+        return f"CPU {statistics.median(c):5.1f} us/line ({c[0]:.1f}-{c[-1]:.1f})"
+
+    def paired(key: str, base: str) -> str:   # ratio within each round, as the runs alternate
+        r = sorted(a[0] / b[0] for a, b in zip(t[key], t[base]))
+        return f"{r[0]:.2f}-{r[-1]:.2f}"
+
+    print(f"pass-through, {n} lines, instant-ok board, {rounds} alternating rounds (best, range of rounds):")
+    rt = 1e6 / best("direct")
+    print(f"  ping-pong host, direct pty pair        {best('direct'):8.0f} lines/s  [{spread('direct')}]  "
+          f"round trip {rt:.1f} us")
+    for key, label in (("daemon", "through the daemon"), ("relay", "through a bare Python relay")):
+        print(f"  ping-pong host, {label:<22} {best(key):8.0f} lines/s  [{spread(key)}]  "
+              f"ratio {best(key) / best('direct'):.2f} (rounds {paired(key, 'direct')})  {cpu(key)}")
+    print(f"  8 lines in flight, direct pty pair     {best('direct_w8'):8.0f} lines/s  [{spread('direct_w8')}]")
+    for key, rx in (("daemon_w8", 128), ("daemon_w8_rx1k", 1024)):
+        print(f"  8 in flight through the daemon, rx {rx:<4} {best(key):8.0f} lines/s  [{spread(key)}]  "
+              f"ratio {best(key) / best('direct_w8'):.2f}  {cpu(key)}")
+    print("  (targets: >= 5000 lines/s and >= 0.8 of direct, ping-pong)")
+
+
+def print_python(n: int) -> None:
+    print(f"pass-through code alone (pty reads/writes replaced by queues, no loop), {n} lines, best of 3:")
+    for window in (1, 8):
+        r = python_per_line(n, window)
+        print(f"  {window} line(s) per host read: daemon {r['daemon']:5.1f} us/line, bare relay "
+              f"{r['relay']:4.1f} us/line")
 
 
 def print_kitten(kitten: tuple[str, str]) -> None:

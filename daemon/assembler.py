@@ -218,9 +218,10 @@ class Assembler:
                     self.buffered -= 1
                 elif not lines:
                     self.buffered -= len(seg.original)
-                if not lines:
                     segments.popleft()
                 return line
+            if seg.index is None and len(segments) == 1:
+                return None   # kept for the next line: pass-through makes no segment per line
             segments.popleft()
         return None
 
