@@ -114,7 +114,9 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     verts = np.repeat(starts, counts) + (np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts))
     path_of_v = np.repeat(np.arange(len(ps)), np.diff(off))
     nv = len(path_of_v)
-    segs = verts[np.isin(verts + 1, verts) & (path_of_v[np.minimum(verts + 1, nv - 1)] == path_of_v[verts])]
+    chosen = np.zeros(nv + 1, bool)
+    chosen[verts] = True
+    segs = verts[chosen[verts + 1] & (path_of_v[np.minimum(verts + 1, nv - 1)] == path_of_v[verts])]
     xyz = ps.xyz
     # Samples: every vertex and points every <= `sample` mm inside each segment (the checker's
     # spacing for the graph; 0: the mid-point only, enough to see where an order flips).
@@ -125,17 +127,16 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     fr = (kk + 0.5) / nin[rep]
     pos = np.concatenate([verts.astype(float), segs[rep] + fr])
     qxyz = np.vstack([xyz[verts], xyz[segs[rep]] + (xyz[segs[rep] + 1] - xyz[segs[rep]]) * fr[:, None]])
-    skip = None
-    if keys is not None:
-        skip = (np.asarray(keys[0])[path_of_v[np.concatenate([verts, segs[rep]])]],
-                np.asarray(keys[1])[path_of_v[segs]])
-    only = (path_of_v[np.concatenate([verts, segs[rep]])], path_of_v[segs]) if own_only else None
+    q_path = path_of_v[np.concatenate([verts, segs[rep]])]
+    skip = None if keys is None else (np.asarray(keys[0])[q_path], np.asarray(keys[1])[path_of_v[segs]])
+    only = (q_path, path_of_v[segs]) if own_only else None
     qi, si, d, t = interference.closest_pairs(qxyz[:, :2], xyz[segs, :2], xyz[segs + 1, :2], e, step, skip, only)
-    nxt = np.searchsorted(segs, segs + 1)
-    nxt_ok = (nxt < len(segs)) & (segs[np.minimum(nxt, len(segs) - 1)] == segs + 1)
-    prv = np.searchsorted(segs, segs - 1)
-    prv_ok = segs[np.minimum(prv, len(segs) - 1)] == segs - 1
-    lm = interference.local_nearest(qi, si, d, t, np.where(prv_ok, prv, -1), np.where(nxt_ok, nxt, -1))
+    # segs is sorted: a segment's successor along its path, if chosen, is the next one.
+    follows = segs[1:] == segs[:-1] + 1
+    nxt_ok = np.concatenate([follows, [False]])
+    prv_ok = np.concatenate([[False], follows])
+    si_all = np.arange(len(segs))
+    lm = interference.local_nearest(qi, si, d, t, np.where(prv_ok, si_all - 1, -1), np.where(nxt_ok, si_all + 1, -1))
     qi, si, d, t = qi[lm], si[lm], d[lm], t[lm]
     # A neighbour's nearest point at its own end, seen from inside this path, measures this
     # path's slope; the end vertex itself, as a sample, sees this path at its true nearest
