@@ -462,13 +462,16 @@ def _pieces(ps: PathSet, runs: list) -> tuple[PathSet, np.ndarray]:
         z = np.zeros(0, np.int64)
         return PathSet(ps.z, ps.h, z, z, np.zeros(1, np.int64), np.zeros((0, 3)), np.zeros(0),
                        np.zeros(0), np.zeros(0), np.zeros(0, bool), [], {}), np.zeros(0)
-    pos_l = []
-    for _, a, b in runs:
-        inner = np.arange(math.floor(a) + 1, math.ceil(b), dtype=float)
-        pos_l.append(np.concatenate([[a], inner[(inner > a) & (inner < b)], [b]]))
-    pos = np.concatenate(pos_l)
-    off = np.concatenate([[0], np.cumsum([len(x) for x in pos_l])]).astype(np.int64)
-    parent = np.asarray([r[0] for r in runs], np.int64)
+    rr = np.asarray(runs, float)
+    parent, a, b = rr[:, 0].astype(np.int64), rr[:, 1], rr[:, 2]
+    # Each run: its start, every whole vertex strictly inside, its end.
+    inner0 = np.floor(a) + 1
+    size = np.maximum(0, np.ceil(b) - inner0).astype(np.int64) + 2
+    off = np.concatenate([[0], np.cumsum(size)]).astype(np.int64)
+    run_of = np.repeat(np.arange(len(runs)), size)
+    pos = inner0[run_of] + (np.arange(int(off[-1])) - off[:-1][run_of] - 1)
+    pos[off[:-1]] = a
+    pos[off[1:] - 1] = b
     n = len(ps.xyz)
     k0 = np.clip(np.floor(pos).astype(np.int64), 0, n - 1)
     last_of_path = (ps.off[1:] - 1)[np.repeat(parent, np.diff(off))]
