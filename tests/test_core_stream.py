@@ -97,3 +97,34 @@ def test_a_first_layer_split_by_a_quiet_host_is_neither_placed_on_nor_changed():
     from sublayer.core import gcode, layers
     lay = layers.split(gcode.parse(lines))
     assert out[: lay.start[1]] == lines[: lay.start[1]]
+
+
+def _with_arcs(text: str) -> str:
+    """The wedge fixture with a small full circle (a G3 and a G2 half, relative E) printed at
+    the end of every layer on the wedge's high side: out of reach low down, on the surface in
+    the top layers. Arcs through the whole engine, offline and live."""
+    out, seen = [], 0
+    for line in text.split("\n"):
+        seen += line.startswith(";LAYER_CHANGE")
+        if line.startswith(";LAYER_CHANGE") and seen > 1:
+            out += ["G1 E-0.8 F2100", "G1 X134.5 Y105 F9000", "G1 E0.8 F2100",
+                    "G3 X131.5 Y105 I-1.5 J0 E0.23 F1200", "G2 X134.5 Y105 I1.5 J0 E0.23", "G1 E-0.8 F2100"]
+        out.append(line)
+    return "\n".join(out)
+
+
+def test_stream_equals_offline_with_arcs(tmp_path):
+    text = strip_comments(_with_arcs((G / "wedge10_h0.6_prusa_rel.gcode").read_text()))
+    src = tmp_path / "in.gcode"
+    src.write_text(text)
+    cfg = defaults()
+    offline = tmp_path / "out.gcode"
+    stats = pipeline.process_file(str(src), str(M / "wedge10.stl"), str(offline), config=cfg, transform="none")
+    assert stats["ploughs"] == 0
+    out = [l for l in offline.read_text().split("\n") if l]
+    # Some arcs moved (now G1 segments), the ones out of reach are still arcs.
+    arcs_in = sum(l.startswith(("G2 ", "G3 ")) for l in text.split("\n"))
+    assert 0 < sum(l.startswith(("G2 ", "G3 ")) for l in out) < arcs_in
+    mesh, _ = mesh_mod.load_mesh(M / "wedge10.stl")
+    live = stream_through(stream.make_engine(mesh, "none", cfg), [l for l in text.split("\n") if l])
+    assert live == out
