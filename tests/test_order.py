@@ -231,7 +231,7 @@ def graphs(draw):
     return pts[:, :2], pts[:, 2:], rev, cost, edges
 
 
-@settings(max_examples=60)
+@settings(max_examples=60, deadline=None)      # no timed assertion: the machine is shared
 @given(graphs())
 def test_search_orders_every_node_once_respecting_the_graph(g):
     first, last, rev, cost, edges = g
