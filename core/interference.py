@@ -123,7 +123,7 @@ def _samples(a: np.ndarray, b: np.ndarray, step: float) -> tuple[np.ndarray, np.
 def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarray, w: float,
                 tau: float, alpha_deg: float, tol: float, chunk: int = 256, lookback: int = 20000, detail: bool = False,
                 drags: bool = True, linear: list | None = None, query: np.ndarray | None = None,
-                rise: float | None = None) -> dict:
+                rise: float | None = None, batch: bool = True) -> dict:
     """Ploughs and drags of moves p0[i] -> p1[i] ((n,3), rows in print order).
 
     Queries are processed in chunks of consecutive samples; each chunk is compared with the
@@ -135,7 +135,8 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
     parameter, query parameter, distance, query sample). `query` (mask over rows) limits the
     extrusion samples looked at (every extrusion row stays a bead). `rise` fixes the largest
     bead-over-tip height the reach allows for (default: each chunk's own), for a caller that
-    will change heights and needs every pair that could ever matter.
+    will change heights and needs every pair that could ever matter. With `rise`, the samples
+    are paired in one batch where that gives the chunked pairs (batch=False: chunk by chunk).
     With detail=True the result also lists every violation as (query row, bead row, depth), and
     in `ploughs_t`/`drags_t` where on its move each one's sample is.
     """
@@ -174,7 +175,7 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
             and every bead above every tip less tol (the lift's settle), all the samples at
             once with each pair held to its chunk's beads: the same pairs, not a pass a chunk."""
             n = len(q)
-            if whole is not None and len(ei) <= lookback and btop.min() > q[:, 2].max() + tol:
+            if batch and whole is not None and len(ei) <= lookback and btop.min() > q[:, 2].max() + tol:
                 last = np.minimum(np.arange(0, n, chunk) + chunk, n) - 1
                 hi_k = np.searchsorted(ei, line_of[last])
                 qi, si, d, ts = whole.closest(q[:, :2], (tau + w) / 2.0 + rise * cot + 1e-6)

@@ -411,3 +411,27 @@ def test_first_by_is_lexsorts_head(rows, limit):
     c, d, nodes = a[:, 0] / 2, a[:, 1] / 3, a[:, 2].astype(np.int64)
     want = np.lexsort((nodes, d, c))[:limit]
     assert order._first_by(c, d, nodes, limit).tolist() == want.tolist()
+
+
+@pytest.mark.parametrize("name", list(SHAPES))
+def test_the_settles_batch_pairs_are_the_chunked_ones(processed, name):
+    """With the rise fixed, the checker pairs a layer's samples in one batch (the lift's
+    settle); the pairs, their parameters and order are those of the chunk-by-chunk replay."""
+    from sublayer.core.interference import _moves, check_moves
+    _, params, res, _ = processed[name]
+    p0, p1, ext, trav = _moves(res[True][0])
+    zs = np.unique(np.round(p1[ext, 2], 1))
+    compared = 0
+    for z in zs[len(zs) // 3:len(zs) // 3 + 3]:
+        m = (np.abs(p0[:, 2] - z) < 0.35) & (np.abs(p1[:, 2] - z) < 0.35)
+        got = []
+        for batch in (True, False):
+            lin: list = []
+            check_moves(p0[m], p1[m], ext[m], trav[m], params.w, params.tau, params.alpha_deg, -1.0,
+                        drags=False, linear=lin, rise=0.6, batch=batch)
+            got.append([np.concatenate(x) for x in zip(*lin)] if lin else [])
+        assert len(got[0]) == len(got[1])
+        for a, b in zip(*got):
+            assert np.array_equal(a, b)
+        compared += len(got[0][0]) if got[0] else 0
+    assert compared > 0
