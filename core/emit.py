@@ -207,6 +207,11 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
                     z_after = program.xyz[i, 2]
                     extruding = program.de[i] > 1e-9
                     need = travel_need.get(i)
+                    if moved and not extruding and cur["xy"] is not None and beads.grid is not None:
+                        # The printer is not where the source thinks (a path was moved away):
+                        # this travel starts from where the printer is.
+                        got = beads.need(np.array([cur["xy"]]), np.array([program.xyz[i, :2]]), pos)[0]
+                        need = float(got) if np.isfinite(got) else None
                     if extruding:
                         if not program.has_z[i] and st.z is not None and abs(st.z - z_before) > 5e-4:
                             emit(f"G1 Z{fmt(z_before, 3)}")

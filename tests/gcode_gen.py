@@ -66,3 +66,14 @@ def strip_comments(text: str) -> str:
         if code:
             out.append(code)
     return "\n".join(out) + "\n"
+
+
+class FieldCaster:
+    """A caster whose top surface is z + field(x, y): lets a test choose every vertex's height."""
+
+    def __init__(self, field):
+        self.field = field
+
+    def nearest(self, xy, z, lo, hi):
+        d = self.field(xy[:, 0], xy[:, 1])
+        return d, np.ones(len(d)), np.ones(len(d), bool)

@@ -19,23 +19,14 @@ from sublayer.core.config import defaults
 from sublayer.core.gcode import State, parse
 from sublayer.core.interference import check_program
 
+from gcode_gen import FieldCaster
+
 ROOT = Path(__file__).resolve().parent.parent
 GCODE = ROOT / "fixtures" / "gcode"
 MESHES = ROOT / "fixtures" / "meshes"
 
 
 # ---- helpers --------------------------------------------------------------------------------
-
-class FieldCaster:
-    """A caster whose top surface is z + field(x, y): lets a test choose every vertex's height."""
-
-    def __init__(self, field):
-        self.field = field
-
-    def nearest(self, xy, z, lo, hi):
-        d = self.field(xy[:, 0], xy[:, 1])
-        return d, np.ones(len(d)), np.ones(len(d), bool)
-
 
 def gcode_layer(paths: list[np.ndarray], role: str = "Perimeter", z: float = 1.2) -> str:
     """A two-layer file (layer 2 at z, h 0.6) whose second layer prints `paths` (XY polylines)."""

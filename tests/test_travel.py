@@ -11,6 +11,8 @@ from hypothesis import strategies as st
 from sublayer.core import travel
 from sublayer.core.gcode import State, parse
 
+from gcode_gen import FieldCaster
+
 R = travel.Retraction(length=0.8, min_travel=2.0, travel_f=9000.0)
 CLEAR = 0.2
 
@@ -76,3 +78,35 @@ def test_every_travel_clears_what_it_must_and_ends_where_asked(z0, z1, need, dx,
     straight_ok = not (hop and dx >= r.min_travel) and (not np.isfinite(need) or need <= min(max(z0, 1.2), max(z1, 1.2)) + travel.SKIM)
     if straight_ok and dx > 1e-3:
         assert sum(1 for a, b in moves if np.allclose(a[:2], b[:2]) and a[2] < b[2] - 1e-3) == (1 if z0 < 1.2 - 5e-4 else 0)
+
+
+def test_a_source_travel_after_a_moved_path_clears_what_lies_on_its_real_way():
+    from sublayer.core import antialias, emit, layers
+    from sublayer.core.antialias import Params
+    from sublayer.core.interference import check_program
+    # Layer 2 (z 1.2): A along y = 0 (raised 0.28), D below it (lowered 0.1), E far away, then
+    # the source's travel from E's end (20, 6) to (5, 3) and C. Printed as E, A, D, then the
+    # rest, the printer is at D's end (5, -3) when that travel starts: its real way crosses A,
+    # the way the source planned it does not.
+    text = "\n".join([
+        "G90", "M83", "G1 Z0.6 F600", "G1 X-5 Y-10 F9000", "G1 X25 Y-10 E1.5 F1200", "G1 Z1.2 F600",
+        "G1 X0 Y0 F9000", "G1 X10 Y0 E0.5 F1200",                 # A
+        "G1 X5 Y-8 F9000", "G1 X5 Y-3 E0.25 F1200",               # D
+        "G1 X20 Y5 F9000", "G1 X20 Y6 E0.05 F1200",               # (untouched, far)
+        "G1 X5 Y3 F9000", "G1 X0 Y3 E0.25 F1200", "G1 Z1.8 F600"])  # the travel, C
+    prog = parse(text)
+    lay = layers.split(prog)
+    a, b, z, h = int(lay.start[1]), int(lay.stop[1]), float(lay.z[1]), float(lay.h[1])
+    field = lambda x, y: np.where(np.abs(y) < 0.5, 0.28, np.where(y < -2, -0.1, 0.0))
+    params = Params()
+    ps = antialias.displace(prog, a, b, z, h, FieldCaster(field), params)
+    A, D = [int(np.nonzero(ps.line_start == i)[0][0]) for i in (7, 9)]
+    assert ps.touched[A] and ps.touched[D]
+    plan = emit.Plan([("src", 10, 12), ("path", A, True), ("path", D, True), ("src", 12, b)])
+    lines, _ = emit.write_layer(prog, a, b, ps, plan, params, emit.PrinterState())
+    out = parse(prog.lines[:a] + lines)
+    res = check_program(out, params, 0.02)
+    assert res["drags"] == 0
+    # and the lift is there: the travel to (5, 3) runs above A's top.
+    t = [i for i in range(a, len(out)) if out.lines[i].startswith("G1 X5 Y3")]
+    assert t and out.xyz[t[0], 2] >= z + 0.28 + params.clearance - 1e-6
