@@ -789,78 +789,124 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
                                 other_nb[1::2] | (free[1::2] > 0) | (d_start[1::2] <= D)])
     lonely = ~(entry_ok & allowed).any(axis=1)
     lonely_cost = np.where(lonely, np.min(gc, axis=1), 0.0)
-    # Matches between different nodes, for the second pruning.
-    partner_cnt = [int(np.sum(node_of[nbrs[2 * i]] != i) + np.sum(node_of[nbrs[2 * i + 1]] != i)) for i in range(n)]
-    nbr_nodes = [np.concatenate([node_of[nbrs[2 * i]], node_of[nbrs[2 * i + 1]]]) for i in range(n)]
+    # Matches between different nodes, for the second pruning: a node's endpoints' neighbours
+    # are one run of the pairs (sorted by endpoint), its own endpoints left out.
+    nb_node = node_of[pi]
+    other_pair = nb_node != node_of[qi]
+    nbr_nodes = [[x for x in nb_node[nb_start[2 * i]:nb_start[2 * i + 2]].tolist() if x != i] for i in range(n)]
     succ_order = np.argsort(src, kind="stable")
-    s_sorted, d_sorted = src[succ_order], dst[succ_order]
-    s_start = np.searchsorted(s_sorted, np.arange(n + 1))
+    s_start = np.searchsorted(src[succ_order], np.arange(n + 1)).tolist()
+    d_sorted = dst[succ_order].tolist()
     succ = [d_sorted[s_start[i]:s_start[i + 1]] for i in range(n)]
 
-    st = {
-        "placed": np.zeros(n, bool),
-        "indeg": np.bincount(dst, minlength=n).astype(np.int64) if len(dst) else np.zeros(n, np.int64),
-        "free": free, "cur": -1, "cost": 0.0, "seq": [],
-        "lb": float(lonely_cost.sum()), "matches": sum(partner_cnt),
-    }
-    undo_log: list = []
-
-    # Entry k of node k // 2, orientation k % 2; distances between every exit and entry, once
-    # (the search asks for a row per expansion), while the matrix is small.
+    # A node's successors and neighbours are a handful of ints: plain Python updates them
+    # faster than a numpy call each.
+    placed = [False] * n
+    indeg = np.bincount(dst, minlength=n).tolist() if len(dst) else [0] * n
+    # Entry k is node k // 2 in orientation k % 2. Kept up to date by apply/undo, so that a
+    # candidate's cost is one np.where over a row: zok, 0 where the entry may come next (node
+    # available, orientation allowed) else inf; base_g, a gap's cost there (0 where a gap
+    # already is near); bz = base_g + zok.
+    rev_z = np.where(can_rev, 0.0, np.inf).tolist()
+    avail0 = np.asarray(indeg) == 0
+    zok = np.full(2 * n, np.inf)
+    zok[0::2] = np.where(avail0, 0.0, np.inf)
+    zok[1::2] = np.where(avail0, np.asarray(rev_z), np.inf)
     g_flat = gc.reshape(-1)
-    d_all = np.hypot(ends[None, :, 0] - ends[:, None, 0], ends[None, :, 1] - ends[:, None, 1]) if n <= 512 else None
+    base_g = np.where(free > 0, 0.0, g_flat)
+    bz = base_g + zok
+    st = {"cur": -1, "cost": 0.0, "seq": [],
+          "lb": float(lonely_cost.sum()), "matches": int(other_pair.sum())}
+    undo_log: list = []
+    lonely_l = lonely_cost.tolist()
+    inf = np.inf
+
+    # Distances from an exit to every entry, made the first time the search stands there and
+    # kept (while the layer is small), with which are within D.
+    rows: dict | None = {} if n <= 512 else None
+    close_start = d_start <= D
+
+    def row(cur: int) -> tuple[np.ndarray, np.ndarray]:
+        r = rows.get(cur) if rows is not None else None
+        if r is None:
+            d = np.hypot(ends[:, 0] - ends[cur, 0], ends[:, 1] - ends[cur, 1])
+            r = (d, d <= D)
+            if rows is not None:
+                rows[cur] = r
+        return r
 
     def candidates(limit: int):
-        avail = np.nonzero(~st["placed"] & (st["indeg"] == 0))[0]
-        if len(avail) == 0:
-            return []
-        k = np.concatenate([2 * avail, 2 * avail[can_rev[avail]] + 1])
+        """The first `limit` entries by (cost, distance, node, orientation): what a lexsort of
+        the available entries would put first."""
         cur = st["cur"]
-        if cur < 0:
-            d = d_start[k]
-        elif d_all is not None:
-            d = d_all[cur, k]
-        else:
-            d = np.hypot(*(ends[k] - ends[cur]).T)
-        c = np.where((d <= D) | (st["free"][k] > 0), 0.0, g_flat[k])
-        nodes = k >> 1
-        take = _first_by(c, d, nodes, limit)
-        return [(float(c[i]), float(d[i]), int(nodes[i]), int(k[i] & 1)) for i in take.tolist()]
+        d, close = (d_start, close_start) if cur < 0 else row(cur)
+        c = np.where(close, zok, bz)
+        if limit == 1:
+            i = int(c.argmin())
+            m = c[i]
+            if m < inf:
+                tie = np.flatnonzero(c == m)
+                if len(tie) > 1:
+                    # argmin: the first of equal distances, the lowest node, forward first.
+                    i = int(tie[np.argmin(d[tie])])
+                return [(float(m), float(d[i]), i >> 1, i & 1)]
+        k = np.flatnonzero(zok == 0.0)
+        if len(k) == 0:
+            return []
+        ck = np.where(close[k], 0.0, base_g[k])
+        dk = d[k]
+        take = _first_by(ck, dk, k >> 1, limit).tolist()
+        return [(float(ck[p]), float(dk[p]), int(k[p]) >> 1, int(k[p]) & 1) for p in take]
+
+    def set_zok(e: int, v: float) -> None:
+        zok[e] = v
+        bz[e] = base_g[e] + v
 
     def apply(c: float, d: float, j: int, ori: int) -> None:
-        placed = st["placed"]
         placed[j] = True
-        if len(succ[j]):
-            np.subtract.at(st["indeg"], succ[j], 1)
+        set_zok(2 * j, inf)
+        set_zok(2 * j + 1, inf)
+        for t in succ[j]:
+            indeg[t] -= 1
+            if indeg[t] == 0:
+                set_zok(2 * t, 0.0)
+                set_zok(2 * t + 1, rev_z[t])
         bumped = []
+        cur = st["cur"]
         if d > D:
-            made = [2 * j + ori]
-            if st["cur"] >= 0:
-                made.append(st["cur"])
-            for k in made:
-                bumped.append(nbrs[k])
-            if st["cur"] < 0:
-                bumped.append(start_nb)
+            bumped.append(nbrs[2 * j + ori])
+            bumped.append(nbrs[cur] if cur >= 0 else start_nb)
             for b in bumped:
-                st["free"][b] += 1
-        nn = nbr_nodes[j]
-        lost = 2 * int(np.count_nonzero((nn != j) & ~placed[nn])) if len(nn) else 0
-        undo_log.append((j, st["cur"], c, bumped, lost))
+                free[b] += 1
+                base_g[b] = 0.0
+                bz[b] = zok[b]
+        lost = 0
+        for x in nbr_nodes[j]:
+            if not placed[x]:
+                lost += 2
+        undo_log.append((j, cur, c, bumped, lost))
         st["matches"] -= lost
-        st["lb"] -= lonely_cost[j]
+        st["lb"] -= lonely_l[j]
         st["cost"] += c
         st["cur"] = 2 * j + (1 - ori)
         st["seq"].append((j, bool(ori)))
 
     def undo() -> None:
         j, cur, c, bumped, lost = undo_log.pop()
-        st["placed"][j] = False
-        if len(succ[j]):
-            np.add.at(st["indeg"], succ[j], 1)
-        for b in bumped:
-            st["free"][b] -= 1
+        for t in succ[j]:
+            if indeg[t] == 0:
+                set_zok(2 * t, inf)
+                set_zok(2 * t + 1, inf)
+            indeg[t] += 1
+        placed[j] = False
+        for b in bumped[::-1]:
+            free[b] -= 1
+            base_g[b] = np.where(free[b] > 0, 0.0, g_flat[b])
+            bz[b] = base_g[b] + zok[b]
+        set_zok(2 * j, 0.0)
+        set_zok(2 * j + 1, rev_z[j])
         st["matches"] += lost
-        st["lb"] += lonely_cost[j]
+        st["lb"] += lonely_l[j]
         st["cost"] -= c
         st["cur"] = cur
         st["seq"].pop()
@@ -902,7 +948,7 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
             continue
         c, d, j, ori = frame[0][frame[1]]
         frame[1] += 1
-        if st["cost"] + c + st["lb"] - lonely_cost[j] >= best_cost - 1e-9:
+        if st["cost"] + c + st["lb"] - lonely_l[j] >= best_cost - 1e-9:
             continue
         apply(c, d, j, ori)
         if len(st["seq"]) == n:

@@ -246,6 +246,60 @@ def test_search_orders_every_node_once_respecting_the_graph(g):
     assert res.cost <= res.greedy_cost + 1e-9                      # never worse than greedy
 
 
+def _reference_greedy(first, last, rev, cost, src, dst, start, made0, D):
+    """The greedy start spelled out step by step: among the entries that may come next, the
+    first by (cost, distance, node, forward before reversed); a gap (a jump beyond D) costs its
+    entry's cost unless a gap already made (either side of it) is within D."""
+    n = len(first)
+    indeg = np.bincount(dst, minlength=n) if len(dst) else np.zeros(n, np.int64)
+    placed = np.zeros(n, bool)
+    made = [np.asarray(p, float) for p in made0]
+    cur, order_, total = np.asarray(start, float), [], 0.0
+    for _ in range(n):
+        best = None
+        for j in np.nonzero(~placed & (indeg == 0))[0].tolist():
+            for ori in (0, 1) if rev[j] else (0,):
+                entry = last[j] if ori else first[j]
+                d = float(np.hypot(*(entry - cur)))
+                free = any(np.hypot(*(entry - m)) <= D for m in made)
+                c = 0.0 if d <= D or free else float(cost[j, ori])
+                key = (c, d, j, ori)
+                if best is None or key < best:
+                    best = key
+        c, d, j, ori = best
+        if d > D:
+            made += [cur, last[j] if ori else first[j]]
+        total += c
+        order_.append((j, bool(ori)))
+        placed[j] = True
+        for t in dst[src == j].tolist():
+            indeg[t] -= 1
+        cur = first[j] if ori else last[j]
+    return total, order_
+
+
+@settings(max_examples=80, deadline=None)
+@given(graphs(), st.booleans(), st.booleans())
+def test_the_searchs_greedy_start_is_the_step_by_step_one(g, on_grid, doubled):
+    """The search's incremental bookkeeping (available entries, gaps made, costs per row) picks
+    what the plain step-by-step greedy picks, ties included (points on a coarse grid tie often),
+    also with an edge given twice."""
+    first, last, rev, cost, edges = g
+    if on_grid:
+        first, last = np.round(first / 10) * 4, np.round(last / 10) * 4
+    n = len(first)
+    src = np.array([u for u, _ in edges], np.int64)
+    dst = np.array([v for _, v in edges], np.int64)
+    s2, d2, _ = order.break_cycles(n, src, dst, np.arange(n, dtype=float))
+    if doubled and len(s2):
+        s2, d2 = np.concatenate([s2, s2[:1]]), np.concatenate([d2, d2[:1]])
+    made0 = first[:1] + 0.5
+    res = order.search(first, last, rev, cost, s2, d2, np.zeros(2), made0, 4.0, 1e9, max_expansions=50)
+    want_cost, want_order = _reference_greedy(first, last, rev, cost, s2, d2, np.zeros(2), made0, 4.0)
+    assert res.greedy_order == want_order
+    assert res.greedy_cost == pytest.approx(want_cost)
+
+
 def test_search_stops_on_its_budget_with_a_fake_clock():
     rng = np.random.default_rng(3)
     n = 60
