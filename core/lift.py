@@ -22,50 +22,54 @@ _MARGIN = 0.003
 
 def layer_moves(program: Program, items: list, paths: PathSet) -> tuple:
     """The layer's moves in print order as the writer will emit them: p0, p1 (n,3), extrusion
-    and travel masks, and for each row the vertex of `paths` that ends it (-1: a source line)."""
-    p0s, p1s, exts, vtx = [], [], [], []
-    here = None
-    for it in items:
-        if it[0] == "src":
-            s, t = it[1], it[2]
-            k = program.kind[s:t]
-            a, b = program.start_xyz[s:t], program.xyz[s:t]
-            moved = np.linalg.norm(b[:, :2] - a[:, :2], axis=1) > 1e-9
-            m = ((k == MOVE) | (k == ARC)) & moved & ~program.unsafe[s:t]
-            if m.any():
-                if here is not None and np.linalg.norm(a[m][0, :2] - here[:2]) > 5e-4:
-                    p0s.append(here[None])
-                    p1s.append(a[m][:1])
-                    exts.append(np.zeros(1, bool))
-                    vtx.append(np.full(1, -1))
-                p0s.append(a[m])
-                p1s.append(b[m])
-                exts.append(program.de[s:t][m] > 1e-9)
-                vtx.append(np.full(int(m.sum()), -1))
-                here = b[m][-1]
-        else:
-            sl = paths.path(it[1])
-            if sl.stop - sl.start < 2:
-                continue
-            # As the writer will print it (1 um): the checker's bead-end tests are that sharp.
-            xyz = np.round(paths.xyz[sl], 3)
-            if here is not None and np.linalg.norm(xyz[0, :2] - here[:2]) > 5e-4:
-                p0s.append(here[None])
-                p1s.append(xyz[:1])
-                exts.append(np.zeros(1, bool))
-                vtx.append(np.full(1, -1))
-            p0s.append(xyz[:-1])
-            p1s.append(xyz[1:])
-            exts.append(paths.e[sl][1:] > 0)
-            vtx.append(np.arange(sl.start + 1, sl.stop))
-            here = xyz[-1]
-    if not p0s:
-        z = np.zeros((0, 3))
-        return z, z, np.zeros(0, bool), np.zeros(0, bool), np.zeros(0, np.int64)
-    p0, p1 = np.vstack(p0s), np.vstack(p1s)
-    ext = np.concatenate(exts)
+    and travel masks, and for each row the vertex of `paths` that ends it (-1: a source line).
+
+    Every item's rows at once: a source item's motion lines, a path's segments (at the writer's
+    1 um: the checker's bead-end tests are that sharp), and a travel from where the last item
+    ended wherever the next begins elsewhere."""
+    n_it = len(items)
+    z3 = np.zeros((0, 3))
+    if n_it == 0:
+        return z3, z3, np.zeros(0, bool), np.zeros(0, bool), np.zeros(0, np.int64)
+    is_src = np.fromiter((it[0] == "src" for it in items), bool, n_it)
+    first = np.fromiter((it[1] for it in items), np.int64, n_it)
+    stop = np.fromiter((it[2] if it[0] == "src" else 0 for it in items), np.int64, n_it)
+    # A path item's rows are its segments: vertices off[i] + 1 .. off[i + 1] - 1.
+    pi = first[~is_src]
+    first[~is_src] = paths.off[pi] + 1
+    stop[~is_src] = paths.off[pi + 1]
+    cnt = np.maximum(stop - first, 0)
+    item = np.repeat(np.arange(n_it), cnt)
+    u = np.repeat(first - np.cumsum(cnt) + cnt, cnt) + np.arange(int(cnt.sum()))
+    src_row = is_src[item]
+    us = u[src_row]
+    a, b = program.start_xyz[us], program.xyz[us]
+    k = program.kind[us]
+    moved = np.linalg.norm(b[:, :2] - a[:, :2], axis=1) > 1e-9
+    keep = np.ones(len(u), bool)
+    keep[src_row] = ((k == MOVE) | (k == ARC)) & moved & ~program.unsafe[us]
+    p0 = np.empty((len(u), 3))
+    p1 = np.empty((len(u), 3))
+    ext = np.empty(len(u), bool)
+    vtx = np.full(len(u), -1, np.int64)
+    p0[src_row], p1[src_row] = a, b
+    ext[src_row] = program.de[us] > 1e-9
+    up = u[~src_row]
+    xr = np.round(paths.xyz, 3)
+    p0[~src_row], p1[~src_row] = xr[up - 1], xr[up]
+    ext[~src_row] = paths.e[up] > 0
+    vtx[~src_row] = up
+    p0, p1, ext, vtx, item = p0[keep], p1[keep], ext[keep], vtx[keep], item[keep]
+    if len(p0) == 0:
+        return z3, z3, np.zeros(0, bool), np.zeros(0, bool), np.zeros(0, np.int64)
+    # A travel where an item begins away from where the last one (with rows) ended.
+    head = np.nonzero(item[1:] != item[:-1])[0] + 1
+    jump = head[np.linalg.norm(p0[head, :2] - p1[head - 1, :2], axis=1) > 5e-4]
+    if len(jump):
+        p0, p1 = np.insert(p0, jump, p1[jump - 1], axis=0), np.insert(p1, jump, p0[jump], axis=0)
+        ext, vtx = np.insert(ext, jump, False), np.insert(vtx, jump, -1)
     moved = np.linalg.norm(p1[:, :2] - p0[:, :2], axis=1) > 1e-9
-    return p0, p1, ext & moved, ~ext & moved, np.concatenate(vtx)
+    return p0, p1, ext & moved, ~ext & moved, vtx
 
 
 def near_rows(p0: np.ndarray, p1: np.ndarray, mine: np.ndarray, r: float) -> np.ndarray:

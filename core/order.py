@@ -594,22 +594,44 @@ class Contour:
                 loops = [np.vstack([hull, hull[:1]])]
         if not loops:
             return
-        vx, ang = [], []
-        sides = _model_sides([l[:-1] if len(l) > 3 else l for l in loops], loops)
-        for loop, side in zip(loops, sides):
-            loop = _densify(loop, w / 2)
-            closed = np.linalg.norm(loop[0] - loop[-1]) < w
-            pts = loop[:-1] if closed and len(loop) > 3 else loop
-            prev = np.roll(pts, 1, axis=0)
-            nxt = np.roll(pts, -1, axis=0)
-            a, b = pts - prev, nxt - pts
-            phi = np.arctan2(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0], np.einsum("ij,ij->i", a, b))
-            if not closed:
-                phi[0] = phi[-1] = 0.0
-            vx.append(pts)
-            ang.append(math.pi + side * phi)
-        self.ang = np.concatenate(ang)
-        self.grid = PointGrid(np.vstack(vx), self.ang, 2 * w)
+        sides = np.asarray(_model_sides([l[:-1] if len(l) > 3 else l for l in loops], loops))
+        # Every loop at once: densified every w/2 (as _densify does each), the closing point of
+        # a closed loop dropped, the turn at every point from its neighbours along its loop.
+        size = np.array([len(l) for l in loops])
+        pts_in = np.vstack(loops)
+        start = np.concatenate([[0], np.cumsum(size)[:-1]])
+        is_last = np.zeros(len(pts_in), bool)
+        is_last[start + size - 1] = True
+        a = np.nonzero(~is_last)[0]
+        nseg = np.maximum(1, np.ceil(np.linalg.norm(pts_in[a + 1] - pts_in[a], axis=1) / (w / 2)).astype(np.int64))
+        seg = np.repeat(np.arange(len(a)), nseg)
+        t = (np.arange(nseg.sum()) - np.repeat(np.cumsum(nseg) - nseg, nseg)) / nseg[seg]
+        p0 = pts_in[a][seg]
+        dense = p0 + (pts_in[a + 1][seg] - p0) * t[:, None]
+        loop_of_seg = np.repeat(np.arange(len(loops)), size - 1)[seg]
+        n_dense = np.bincount(loop_of_seg, minlength=len(loops)) + 1
+        d_start = np.concatenate([[0], np.cumsum(n_dense)[:-1]])
+        full = np.empty((int(n_dense.sum()), 2))
+        last_at = d_start + n_dense - 1
+        inner = np.ones(len(full), bool)
+        inner[last_at] = False
+        full[inner] = dense
+        full[last_at] = pts_in[start + size - 1]
+        closed = np.linalg.norm(full[d_start] - full[last_at], axis=1) < w
+        m = np.where(closed & (n_dense > 3), n_dense - 1, n_dense)
+        loop_of = np.repeat(np.arange(len(loops)), m)
+        k = np.arange(int(m.sum())) - np.repeat(np.cumsum(m) - m, m)
+        base = d_start[loop_of]
+        mm = m[loop_of]
+        pts = full[base + k]
+        prev = full[base + (k - 1) % mm]
+        nxt = full[base + (k + 1) % mm]
+        va, vb = pts - prev, nxt - pts
+        phi = np.arctan2(va[:, 0] * vb[:, 1] - va[:, 1] * vb[:, 0], np.einsum("ij,ij->i", va, vb))
+        open_end = ~closed[loop_of] & ((k == 0) | (k == mm - 1))
+        phi[open_end] = 0.0
+        self.ang = math.pi + sides[loop_of] * phi
+        self.grid = PointGrid(pts, self.ang, 2 * w)
 
     def theta(self, points: np.ndarray) -> np.ndarray:
         """The exterior angle at the sharpest contour point within 2w of each point, or 2 pi
@@ -972,6 +994,13 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
 # ---- the hook ------------------------------------------------------------------------------
 
 def _blocks(program: Program, a: int, b: int) -> list[tuple[int, int]]:
+    # Every object mark has one of these words (ASCII text: as the pattern's case-folding
+    # sees it): one look over the layer's text rules most layers out before the line-by-line match.
+    text = "\n".join(program.lines[a:b])
+    if text.isascii():
+        low = text.lower()
+        if "m486" not in low and "exclude_object_" not in low and "printing object" not in low:
+            return [(a, b)] if b > a else []
     marks = [i for i in range(a, b) if _OBJECT_MARK.match(program.lines[i])]
     cuts = [a] + [m for m in marks if m > a] + [b]
     return [(cuts[i], cuts[i + 1]) for i in range(len(cuts) - 1) if cuts[i + 1] > cuts[i]]

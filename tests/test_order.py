@@ -480,3 +480,56 @@ def test_the_settles_batch_pairs_are_the_chunked_ones(processed, name):
             assert np.array_equal(a, b)
         compared += len(got[0][0]) if got[0] else 0
     assert compared > 0
+
+
+@pytest.mark.parametrize("mark", ["M486 S1", "  m486 s-1", "EXCLUDE_OBJECT_START NAME=a", "; printing object a.stl",
+                                  ";Stop printing object a", "; printing object é.stl"])
+def test_object_blocks_are_cut_at_every_mark(mark):
+    """The layer is worked on per object block; the quick look over the layer's text must never
+    miss a mark (upper or lower case, non-ASCII text), and a layer without one is one block."""
+    lines = ["G1 X0 Y0 E1", "G1 X1 Y0 E1", mark, "G1 X2 Y0 E1", "; facade", "G1 X3 Y0 E1"]
+    program = parse("\n".join(lines))
+    assert order._blocks(program, 0, len(lines)) == [(0, 2), (2, len(lines))]
+    assert order._blocks(program, 3, len(lines)) == [(3, len(lines))]
+    assert order._blocks(program, 3, 3) == []
+
+
+@pytest.mark.parametrize("name", ["dome", "roof"])
+def test_the_lifts_layer_moves_are_the_items_one_by_one(processed, name):
+    """lift.layer_moves builds every item's rows at once; item by item they are: a source
+    item's motion lines, a path's segments at 1 um, and a travel wherever the next item begins
+    away from where the last one with rows ended."""
+    from sublayer.core.gcode import ARC, MOVE
+    program, params, _, engine = processed[name]
+    lay = layers_mod.split(program)
+    checked = 0
+    for k in range(1, len(lay)):
+        a, b = int(lay.start[k]), int(lay.stop[k])
+        ps = antialias.displace(program, a, b, float(lay.z[k]), float(lay.h[k]), engine.caster, params, None)
+        if not ps.touched.any():
+            continue
+        plan, _ = order.order_layer(program, a, b, ps, params, engine.order)
+        rows, here = [], None           # (p0, p1, extruding, vertex)
+        for it in plan.items:
+            if it[0] == "src":
+                mine = [(program.start_xyz[i], program.xyz[i], program.de[i] > 1e-9, -1) for i in range(it[1], it[2])
+                        if program.kind[i] in (MOVE, ARC) and not program.unsafe[i]
+                        and np.linalg.norm(program.xyz[i, :2] - program.start_xyz[i, :2]) > 1e-9]
+            else:
+                sl = plan.paths.path(it[1])
+                xyz = np.round(plan.paths.xyz[sl], 3)
+                mine = [(xyz[v - 1], xyz[v], plan.paths.e[sl.start + v] > 0, sl.start + v) for v in range(1, len(xyz))]
+            if mine and here is not None and np.linalg.norm(mine[0][0][:2] - here[:2]) > 5e-4:
+                rows.append((here, mine[0][0], False, -1))
+            rows += mine
+            here = mine[-1][1] if mine else here
+        p0, p1, ext, trav, vtx = lift.layer_moves(program, plan.items, plan.paths)
+        assert np.array_equal(p0, np.array([r[0] for r in rows])) and np.array_equal(p1, np.array([r[1] for r in rows]))
+        moved = np.linalg.norm(p1[:, :2] - p0[:, :2], axis=1) > 1e-9
+        assert ext.tolist() == [bool(r[2]) and m for r, m in zip(rows, moved)]
+        assert trav.tolist() == [not r[2] and m for r, m in zip(rows, moved)]
+        assert vtx.tolist() == [r[3] for r in rows]
+        checked += 1
+        if checked == 3:
+            break
+    assert checked == 3
