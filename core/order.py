@@ -141,14 +141,14 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     # A neighbour's nearest point at its own end, seen from inside this path, measures this
     # path's slope; the end vertex itself, as a sample, sees this path at its true nearest
     # point, so such pairs are left to it (end against end stays).
-    first_seg = ~prv_ok[si]
-    last_seg = ~nxt_ok[si]
-    n_end = ((t <= 1e-9) & first_seg) | ((t >= 1 - 1e-9) & last_seg)
-    qpos = pos[qi]
-    qv0 = np.floor(qpos).astype(np.int64)
-    q_is_end = (qpos == np.floor(qpos)) & ((qv0 == off[:-1][path_of_v[qv0]]) | (qv0 == off[1:][path_of_v[qv0]] - 1))
-    ok = ~n_end | q_is_end
-    qi, si, d, t = qi[ok], si[ok], d[ok], t[ok]
+    n_end = ((t <= 1e-9) & ~prv_ok[si]) | ((t >= 1 - 1e-9) & ~nxt_ok[si])
+    ok = ~n_end
+    ke = np.nonzero(n_end)[0]
+    if len(ke):
+        qpos = pos[qi[ke]]
+        qv0 = np.floor(qpos).astype(np.int64)
+        ok[ke] = (qpos == np.floor(qpos)) & ((qv0 == off[:-1][path_of_v[qv0]]) | (qv0 == off[1:][path_of_v[qv0]] - 1))
+        qi, si, d, t = qi[ok], si[ok], d[ok], t[ok]
     q, g = pos[qi], segs[si]
     zb = xyz[g, 2] + (xyz[g + 1, 2] - xyz[g, 2]) * t
     # Height difference beyond what the nozzle's surface clears at that distance: positive,
@@ -156,16 +156,23 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     raw = zb - qxyz[qi, 2]
     surf = interference.surface_height(d, params.w, params.tau, params.alpha_deg)
     dz = np.sign(raw) * np.maximum(0.0, np.abs(raw) - surf)
-    if arc is None:
-        arc = _arc(ps)
     if ident is None:
         ident = path_of_v
     qv = np.floor(q).astype(np.int64)
-    seg_len = np.abs(arc[g + 1] - arc[g])
-    q_arc = np.where(q > qv, arc[qv] + (q - qv) * (arc[np.minimum(qv + 1, nv - 1)] - arc[qv]), arc[qv])
+    # Only pairs on one path can be one bead (within `own` along it).
     same = ident[qv] == ident[g]
-    b_arc = arc[g] + np.sign(arc[g + 1] - arc[g]) * t * seg_len
-    far = ~same | (np.abs(q_arc - b_arc) >= own)
+    far = ~same
+    ks = np.nonzero(same)[0]
+    if len(ks):
+        if arc is None:
+            arc = _arc(ps)
+        qk, qvk, gk = q[ks], qv[ks], g[ks]
+        seg_len = np.abs(arc[gk + 1] - arc[gk])
+        q_arc = np.where(qk > qvk, arc[qvk] + (qk - qvk) * (arc[np.minimum(qvk + 1, nv - 1)] - arc[qvk]), arc[qvk])
+        b_arc = arc[gk] + np.sign(arc[gk + 1] - arc[gk]) * t[ks] * seg_len
+        far[ks] = np.abs(q_arc - b_arc) >= own
+    if far.all():
+        return q, g, dz, d, t
     return q[far], g[far], dz[far], d[far], t[far]
 
 

@@ -189,21 +189,39 @@ class SegmentGrid:
             qi, si = qi[want], si[want]
         if len(qi) == 0:
             return qi, si, np.zeros(0), np.zeros(0)
-        # Per coordinate on flat arrays (a gather per term beats (n, 2) rows and einsum).
-        ax, ay, dx, dy, l2 = self._flat()
+        # Per coordinate on flat arrays (a gather per term beats (n, 2) rows and einsum), in
+        # place where the arithmetic allows: t = clip((p . d) / |d|^2), d = |q - (a + d t)|.
+        ax, ay, dx, dy, l2, degenerate = self._flat()
         qx, qy = q[:, 0][qi], q[:, 1][qi]
-        ax, ay, dx, dy, l2 = ax[si], ay[si], dx[si], dy[si], l2[si]
-        px, py = qx - ax, qy - ay
-        t = np.where(l2 > 1e-18, (px * dx + py * dy) / np.maximum(l2, 1e-18), 0.0)
+        ax, ay, dx, dy = ax[si], ay[si], dx[si], dy[si]
+        px = np.subtract(qx, ax)
+        py = np.subtract(qy, ay)
+        px *= dx
+        py *= dy
+        t = np.add(px, py, out=px)
+        if degenerate:
+            l2s = l2[si]
+            t = np.where(l2s > 1e-18, t / np.maximum(l2s, 1e-18), 0.0)
+        else:
+            t /= l2[si]
         np.clip(t, 0.0, 1.0, out=t)
-        ex, ey = qx - (ax + dx * t), qy - (ay + dy * t)
-        d = np.sqrt(ex * ex + ey * ey)
+        ex = np.multiply(dx, t, out=dx)
+        ex += ax
+        np.subtract(qx, ex, out=ex)
+        ey = np.multiply(dy, t, out=dy)
+        ey += ay
+        np.subtract(qy, ey, out=ey)
+        ex *= ex
+        ey *= ey
+        d = np.add(ex, ey, out=ex)
+        np.sqrt(d, out=d)
         ok = d <= r
         return qi[ok], si[ok], d[ok], t[ok]
 
     def _flat(self) -> tuple:
         if getattr(self, "_cols", None) is None:
             d = self.b - self.a
+            l2 = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]
             self._cols = (self.a[:, 0].copy(), self.a[:, 1].copy(), d[:, 0].copy(), d[:, 1].copy(),
-                          d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
+                          l2, bool((l2 <= 1e-18).any()))
         return self._cols

@@ -111,14 +111,18 @@ _coord = st.floats(-20, 20, allow_nan=False, width=32)
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.tuples(_coord, _coord, _coord, _coord), min_size=1, max_size=30),
        st.lists(st.tuples(_coord, _coord), min_size=1, max_size=40),
-       st.floats(0.05, 6.0), st.sampled_from([None, 0.1, 0.7, 3.0]))
-def test_segment_grid_finds_exactly_the_pairs_within_reach(segs, pts, r, cell):
+       st.floats(0.05, 6.0), st.sampled_from([None, 0.1, 0.7, 3.0]), st.booleans())
+def test_segment_grid_finds_exactly_the_pairs_within_reach(segs, pts, r, cell, zero):
     """The grid's pairs are the brute-force ones (each once, sorted by query then segment),
-    whatever its cell size; long, short, degenerate and axis-parallel segments alike."""
+    whatever its cell size; long, short, degenerate and axis-parallel segments alike (with
+    and without a zero-length one: the grid takes a shorter path when there is none)."""
     import numpy as np
     s = np.asarray(segs, float)
     a, b, q = s[:, :2], s[:, 2:], np.asarray(pts, float)
-    b[::4] = a[::4]                          # some zero-length segments
+    if zero:
+        b[::4] = a[::4]                      # some zero-length segments
+    else:
+        b[(b == a).all(axis=1)] += 0.5
     b[1::5, 0] = a[1::5, 0]                  # some vertical ones
     qi, si, d, t = SegmentGrid(a, b, r, cell=cell).closest(q)
     want = _brute_pairs(q, a, b, r)
