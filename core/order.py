@@ -352,11 +352,16 @@ def _near_paths(ps: PathSet, touched: np.ndarray, others: np.ndarray, r: float) 
     if len(others) == 0 or len(touched) == 0:
         return np.zeros(0, np.int64)
     path_of_v = np.repeat(np.arange(len(ps)), np.diff(ps.off))
-    tv = np.isin(path_of_v, touched)
-    ov = np.nonzero(np.isin(path_of_v, others))[0]
-    grid = PointGrid(ps.xyz[tv, :2], np.ones(int(tv.sum())), r)
-    hit = grid.max_within(ps.xyz[ov, :2], r, default=0.0) > 0
-    return np.unique(path_of_v[ov[hit]])
+    is_t = np.zeros(len(ps), bool)
+    is_t[touched] = True
+    is_o = np.zeros(len(ps), bool)
+    is_o[others] = True
+    tv = is_t[path_of_v]
+    ov = np.nonzero(is_o[path_of_v])[0]
+    qi, _ = PointGrid(ps.xyz[tv, :2], np.ones(int(tv.sum())), r).pairs(ps.xyz[ov, :2], r)
+    hit = np.zeros(len(ps), bool)
+    hit[path_of_v[ov[qi]]] = True
+    return np.nonzero(hit)[0]
 
 
 def _whole(ps: PathSet, paths: np.ndarray | None) -> list:
