@@ -908,9 +908,10 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
         bumped = []
         cur = st["cur"]
         if d > D:
-            bumped.append(nbrs[2 * j + ori])
-            bumped.append(nbrs[cur] if cur >= 0 else start_nb)
-            for b in bumped:
+            # A gap made: its ends' neighbourhoods are free from now on (what they were is
+            # kept for the undo, in the order it changed).
+            for b in (nbrs[2 * j + ori], nbrs[cur] if cur >= 0 else start_nb):
+                bumped.append((b, base_g[b], bz[b]))
                 free[b] += 1
                 base_g[b] = 0.0
                 bz[b] = zok[b]
@@ -926,17 +927,18 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
         st["seq"].append((j, bool(ori)))
 
     def undo() -> None:
+        # apply's steps undone in reverse order.
         j, cur, c, bumped, lost = undo_log.pop()
+        for b, old_base, old_bz in bumped[::-1]:
+            free[b] -= 1
+            base_g[b] = old_base
+            bz[b] = old_bz
         for t in succ[j]:
             if indeg[t] == 0:
                 set_zok(2 * t, inf)
                 set_zok(2 * t + 1, inf)
             indeg[t] += 1
         placed[j] = False
-        for b in bumped[::-1]:
-            free[b] -= 1
-            base_g[b] = np.where(free[b] > 0, 0.0, g_flat[b])
-            bz[b] = base_g[b] + zok[b]
         set_zok(2 * j, 0.0)
         set_zok(2 * j + 1, rev_z[j])
         st["matches"] += lost

@@ -246,6 +246,19 @@ def test_search_orders_every_node_once_respecting_the_graph(g):
     assert res.cost <= res.greedy_cost + 1e-9                      # never worse than greedy
 
 
+def _search_case(g, on_grid: bool):
+    """A drawn graph as the search takes it: acyclic edges, optionally every end on a coarse
+    grid (distances tie often), a gap already made near the first node's start."""
+    first, last, rev, cost, edges = g
+    if on_grid:
+        first, last = np.round(first / 10) * 4, np.round(last / 10) * 4
+    n = len(first)
+    src = np.array([u for u, _ in edges], np.int64)
+    dst = np.array([v for _, v in edges], np.int64)
+    s2, d2, _ = order.break_cycles(n, src, dst, np.arange(n, dtype=float))
+    return first, last, rev, cost, s2, d2, first[:1] + 0.5
+
+
 def _reference_greedy(first, last, rev, cost, src, dst, start, made0, D):
     """The greedy start spelled out step by step: among the entries that may come next, the
     first by (cost, distance, node, forward before reversed); a gap (a jump beyond D) costs its
@@ -284,20 +297,113 @@ def test_the_searchs_greedy_start_is_the_step_by_step_one(g, on_grid, doubled):
     """The search's incremental bookkeeping (available entries, gaps made, costs per row) picks
     what the plain step-by-step greedy picks, ties included (points on a coarse grid tie often),
     also with an edge given twice."""
-    first, last, rev, cost, edges = g
-    if on_grid:
-        first, last = np.round(first / 10) * 4, np.round(last / 10) * 4
-    n = len(first)
-    src = np.array([u for u, _ in edges], np.int64)
-    dst = np.array([v for _, v in edges], np.int64)
-    s2, d2, _ = order.break_cycles(n, src, dst, np.arange(n, dtype=float))
+    first, last, rev, cost, s2, d2, made0 = _search_case(g, on_grid)
     if doubled and len(s2):
         s2, d2 = np.concatenate([s2, s2[:1]]), np.concatenate([d2, d2[:1]])
-    made0 = first[:1] + 0.5
     res = order.search(first, last, rev, cost, s2, d2, np.zeros(2), made0, 4.0, 1e9, max_expansions=50)
     want_cost, want_order = _reference_greedy(first, last, rev, cost, s2, d2, np.zeros(2), made0, 4.0)
     assert res.greedy_order == want_order
     assert res.greedy_cost == pytest.approx(want_cost)
+
+
+def _reference_search(first, last, rev, cost, src, dst, start, made0, D, max_expansions, branch=3):
+    """The branch and bound recomputing its state from the sequence at every step (no
+    incremental bookkeeping): what order.search must find, expansion for expansion."""
+    n = len(first)
+    entry = lambda j, o: last[j] if o else first[j]
+    leave = lambda j, o: first[j] if o else last[j]
+    pts = [(e, j) for j in range(n) for e in (first[j], last[j])]
+    near = lambda p, q: np.hypot(*(np.asarray(p) - q)) <= D
+    gc = np.where(np.column_stack([np.ones(n, bool), rev]), cost, np.inf)
+    ok_entry = [[any(near(entry(j, o), e) for e, k in pts if k != j) or any(near(entry(j, o), m) for m in made0)
+                 or near(entry(j, o), start) for o in (0, 1)] for j in range(n)]
+    lonely = [0.0 if any(ok_entry[j][o] and (o == 0 or rev[j]) for o in (0, 1)) else float(gc[j].min()) for j in range(n)]
+
+    def state(seq):
+        made, cur, total = [np.asarray(m, float) for m in made0], np.asarray(start, float), 0.0
+        for j, o in seq:
+            d = float(np.hypot(*(entry(j, o) - cur)))
+            free = any(near(entry(j, o), m) for m in made)
+            total += 0.0 if d <= D or free else float(gc[j, o])
+            if d > D:
+                made += [cur, entry(j, o)]
+            cur = leave(j, o)
+        return made, cur, total
+
+    def cands(seq, limit):
+        made, cur, _ = state(seq)
+        done = {j for j, _ in seq}
+        out = []
+        for j in range(n):
+            if j in done or any(v == j and u not in done for u, v in zip(src.tolist(), dst.tolist())):
+                continue
+            for o in (0, 1) if rev[j] else (0,):
+                d = float(np.hypot(*(entry(j, o) - cur)))
+                free = any(near(entry(j, o), m) for m in made)
+                out.append((0.0 if d <= D or free else float(gc[j, o]), d, j, o))
+        return sorted(out)[:limit]
+
+    def greedy(seq):
+        seq = list(seq)
+        while len(seq) < n:
+            c = cands(seq, 1)[0]
+            seq.append((c[2], c[3]))
+        return state(seq)[2], [(j, bool(o)) for j, o in seq]
+
+    def matches(seq):
+        done = {j for j, _ in seq}
+        live = [(e, j) for e, j in pts if j not in done]
+        return sum(1 for e, j in live for f, k in live if k != j and near(e, f))
+
+    g_cost, g_order = greedy([])
+    best_cost, best_order = g_cost, g_order
+    seq, stack, expansions = [], [[cands([], branch), 0]], 0
+    while stack:
+        if best_cost <= 1e-12:
+            break
+        expansions += 1
+        if expansions > max_expansions:
+            break
+        frame = stack[-1]
+        if frame[1] >= len(frame[0]):
+            stack.pop()
+            if stack:
+                seq.pop()
+            continue
+        c, d, j, o = frame[0][frame[1]]
+        frame[1] += 1
+        done = {x for x, _ in seq}
+        lb = sum(lonely[x] for x in range(n) if x not in done)
+        if state(seq)[2] + c + lb - lonely[j] >= best_cost - 1e-9:
+            continue
+        seq.append((j, o))
+        if len(seq) == n:
+            if state(seq)[2] < best_cost - 1e-9:
+                best_cost, best_order = state(seq)[2], [(x, bool(y)) for x, y in seq]
+            seq.pop()
+            continue
+        if matches(seq) <= 0:
+            cost_, order_ = greedy(seq)
+            if cost_ < best_cost - 1e-9:
+                best_cost, best_order = cost_, order_
+            seq.pop()
+            continue
+        stack.append([cands(seq, branch), 0])
+    return best_cost, best_order, expansions
+
+
+@settings(max_examples=60, deadline=None)
+@given(graphs(), st.booleans(), st.integers(1, 40))
+def test_the_search_is_the_plain_branch_and_bound(g, on_grid, max_exp):
+    """The search's incremental state (available entries, gap costs, the undo log) gives the
+    same result, expansion for expansion, as a branch and bound recomputing everything at
+    every step."""
+    first, last, rev, cost, s2, d2, made0 = _search_case(g, on_grid)
+    res = order.search(first, last, rev, cost, s2, d2, np.zeros(2), made0, 4.0, 1e9, max_expansions=max_exp)
+    want_cost, want_order, want_exp = _reference_search(first, last, rev, cost, s2, d2, np.zeros(2), made0, 4.0,
+                                                        max_exp)
+    assert res.order == want_order and res.expansions == want_exp
+    assert res.cost == pytest.approx(want_cost)
 
 
 def test_search_stops_on_its_budget_with_a_fake_clock():
