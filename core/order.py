@@ -381,9 +381,16 @@ def cut_runs(runs: list, pmap: np.ndarray, off: np.ndarray, cuts: np.ndarray,
     k0 = np.floor(cuts).astype(np.int64)
     gpos = pmap[k0] + (pmap[np.minimum(k0 + 1, len(pmap) - 1)] - pmap[k0]) * (cuts - k0)
     piece_of = np.repeat(np.arange(len(off) - 1), np.diff(off))[k0]
+    # The cuts grouped by piece, each group sorted: one sort, not a mask per run.
+    o = np.lexsort((gpos, piece_of))
+    g_sorted = gpos[o]
+    bounds = np.searchsorted(piece_of[o], np.arange(len(runs) + 1)).tolist()
     out = []
     for j, (p, a, b) in enumerate(runs):
-        cs = np.sort(gpos[piece_of == j])
+        if bounds[j] == bounds[j + 1]:
+            out.append((p, a, b))
+            continue
+        cs = g_sorted[bounds[j]:bounds[j + 1]]
         cs = cs[(cs > a + 1e-3) & (cs < b - 1e-3)]
         if len(cs) > 1:
             cs = cs[np.concatenate([[True], np.diff(cs) > 1e-3])]
@@ -1022,27 +1029,27 @@ def _blocks(program: Program, a: int, b: int) -> list[tuple[int, int]]:
 
 def _subset(ps: PathSet, sp: Split, order: list) -> PathSet:
     """A PathSet of the ordered subpaths, reversed where the order says so."""
-    xs, ds, es, fs, off = [], [], [], [], [0]
-    for j, rev in order:
-        sl = slice(int(sp.v0[j]), int(sp.v1[j]) + 1)
-        xyz, delta, e, f = ps.xyz[sl], ps.delta[sl], ps.e[sl].copy(), ps.f[sl].copy()
-        e[0] = 0.0
-        if rev:
-            xyz, delta = xyz[::-1], delta[::-1]
-            e = np.concatenate([[0.0], e[:0:-1]])
-            f = np.concatenate([[f[-1]], f[:0:-1]])
-        xs.append(xyz)
-        ds.append(delta)
-        es.append(e)
-        fs.append(f)
-        off.append(off[-1] + len(xyz))
     par = np.asarray([int(sp.parent[j]) for j, _ in order], np.int64)
     if not order:
         return PathSet(ps.z, ps.h, par, par, np.zeros(1, np.int64), np.zeros((0, 3)), np.zeros(0),
                        np.zeros(0), np.zeros(0), np.zeros(0, bool), [], {})
-    return PathSet(ps.z, ps.h, ps.line_start[par], ps.line_stop[par], np.asarray(off, np.int64),
-                   np.vstack(xs), np.concatenate(ds), np.concatenate(es), np.concatenate(fs),
-                   np.ones(len(order), bool), [ps.role[p] for p in par.tolist()], {})
+    # Every subpath's vertex indices at once: forward v0 + i, reversed v1 - i; reversed, the
+    # segment ending at local vertex i >= 1 is the one that ended at v1 + 1 - i (its e and f),
+    # and the first vertex takes the feed of the last segment.
+    jj = np.asarray([j for j, _ in order], np.int64)
+    rv = np.asarray([bool(r) for _, r in order], bool)
+    v0, v1 = np.asarray(sp.v0, np.int64)[jj], np.asarray(sp.v1, np.int64)[jj]
+    size = v1 - v0 + 1
+    off = np.concatenate([[0], np.cumsum(size)]).astype(np.int64)
+    k = np.repeat(np.arange(len(order)), size)
+    i = np.arange(int(off[-1])) - off[:-1][k]
+    r = rv[k]
+    idx = np.where(r, v1[k] - i, v0[k] + i)
+    seg = np.where(r, np.where(i == 0, v1[k], v1[k] + 1 - i), idx)
+    e = ps.e[seg]
+    e[off[:-1]] = 0.0
+    return PathSet(ps.z, ps.h, ps.line_start[par], ps.line_stop[par], off, ps.xyz[idx], ps.delta[idx], e,
+                   ps.f[seg], np.ones(len(order), bool), [ps.role[p] for p in par.tolist()], {})
 
 
 def _cfg(order_cfg: dict | None) -> dict:

@@ -639,3 +639,33 @@ def test_the_lifts_layer_moves_are_the_items_one_by_one(processed, name):
         if checked == 3:
             break
     assert checked == 3
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 2), st.integers(2, 6), st.booleans()), min_size=1, max_size=8))
+def test_a_subset_keeps_each_segments_extrusion_and_feed_either_way_round(picks):
+    """order._subset cuts subpaths out of a PathSet and turns some round: every segment keeps
+    its extrusion and feed, whichever way it is printed, and each subpath starts with E 0."""
+    rng = np.random.default_rng(len(picks))
+    n = 24
+    xyz = np.column_stack([rng.uniform(0, 10, (n, 2)), rng.uniform(1, 1.2, n)])
+    e, f = rng.uniform(0.01, 1, n), rng.uniform(600, 3000, n)
+    ps = antialias.PathSet(1.0, 0.2, np.zeros(1, np.int64), np.ones(1, np.int64), np.array([0, n]), xyz,
+                           np.zeros(n), e, f, np.ones(1, bool), ["infill"], {})
+    v0 = np.array([3 * k for k in range(8)])
+    sp = order.Split(np.zeros(8, np.int64), v0, v0 + 2, ())
+    chosen = [(int(a + 3 * (k % 3)) % 8, rev) for k, (a, _, rev) in enumerate(picks)]
+    out = order._subset(ps, sp, chosen)
+    assert out.off.tolist() == [3 * k for k in range(len(chosen) + 1)]
+    for k, (j, rev) in enumerate(chosen):
+        sl = out.path(k)
+        src = list(range(int(v0[j]), int(v0[j]) + 3))
+        got = out.xyz[sl]
+        assert np.array_equal(got, xyz[src][::-1] if rev else xyz[src])
+        assert out.e[sl][0] == 0.0
+        for i in range(1, 3):
+            # The segment printed into local vertex i is the source segment between the same
+            # two points: its E and feed come along.
+            s_end = src[i] if not rev else src[3 - i]
+            assert out.e[sl][i] == e[s_end] and out.f[sl][i] == f[s_end]
+        assert out.f[sl][0] == (f[src[-1]] if rev else f[src[0]])
