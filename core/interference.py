@@ -57,13 +57,15 @@ def closest_pairs(q: np.ndarray, sa: np.ndarray, sb: np.ndarray, radius: float, 
 
 
 def local_nearest(qi: np.ndarray, si: np.ndarray, d: np.ndarray, t: np.ndarray,
-                  prev_seg: np.ndarray, next_seg: np.ndarray) -> np.ndarray:
+                  prev_seg: np.ndarray, next_seg: np.ndarray, in_order: bool = False) -> np.ndarray:
     """Mask of the pairs that are a nearest point of their polyline, not merely of one segment.
 
     A pair clamped to a segment's end is dropped when the adjoining segment of the same
     polyline is paired with the same query at least as close: the polyline's nearest point is
     on that one, and comparing heights at the clamped end would measure the slope, not the
     neighbour. prev_seg/next_seg give the adjoining segment of each segment (-1: none).
+    in_order: the caller vouches that the pairs are sorted by (query, segment), each once, and
+    that adjoining segments are numbered along (prev i - 1, next i + 1): the check is skipped.
     """
     keep = np.ones(len(qi), bool)
     if len(qi) == 0:
@@ -73,8 +75,8 @@ def local_nearest(qi: np.ndarray, si: np.ndarray, d: np.ndarray, t: np.ndarray,
     at0 = t <= 1e-9
     at1 = t >= 1 - 1e-9
     idx = np.arange(S)
-    if np.all(key[1:] > key[:-1]) and np.all((prev_seg == idx - 1) | (prev_seg < 0)) and \
-            np.all((next_seg == idx + 1) | (next_seg < 0)):
+    if in_order or (np.all(key[1:] > key[:-1]) and np.all((prev_seg == idx - 1) | (prev_seg < 0)) and
+                    np.all((next_seg == idx + 1) | (next_seg < 0))):
         # Pairs sorted by (query, segment) and polylines numbered along: the adjoining
         # segment's pair with the same query, if there is one, is the next pair or the last.
         inf = np.array([np.inf])
@@ -230,7 +232,9 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
             cq = q[c0:c1]
             cl = line_of[c0:c1]
             keep = ei[si] < cl[qi]
-            keep &= local_nearest(qi, si, d, ts, prev_seg, next_seg)
+            # Pairs come sorted by (query, bead) from the grid (the candidates are sorted), and
+            # a strand's beads are numbered along it.
+            keep &= local_nearest(qi, si, d, ts, prev_seg, next_seg, in_order=True)
             if name == "ext":
                 # The strand being laid and what it just laid are one bead, not an earlier one.
                 qseg = np.searchsorted(ei, cl[qi])

@@ -136,7 +136,9 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     nxt_ok = np.concatenate([follows, [False]])
     prv_ok = np.concatenate([[False], follows])
     si_all = np.arange(len(segs))
-    lm = interference.local_nearest(qi, si, d, t, np.where(prv_ok, si_all - 1, -1), np.where(nxt_ok, si_all + 1, -1))
+    # SegmentGrid's pairs come sorted by (query, segment), and segs is sorted.
+    lm = interference.local_nearest(qi, si, d, t, np.where(prv_ok, si_all - 1, -1), np.where(nxt_ok, si_all + 1, -1),
+                                    in_order=True)
     qi, si, d, t = qi[lm], si[lm], d[lm], t[lm]
     # A neighbour's nearest point at its own end, seen from inside this path, measures this
     # path's slope; the end vertex itself, as a sample, sees this path at its true nearest

@@ -167,6 +167,8 @@ def test_local_nearest_is_the_same_for_sorted_and_shuffled_pairs(verts, pts, r, 
     next_seg = np.where(np.concatenate([joined[1:], [False]]), idx + 1, -1)
     qi, si, d, t = closest_pairs(np.asarray(pts, float), a, b, r)
     fast = local_nearest(qi, si, d, t, prev_seg, next_seg)
+    # A caller vouching for the order (the grid's pairs are sorted) skips the check, same mask.
+    assert np.array_equal(local_nearest(qi, si, d, t, prev_seg, next_seg, in_order=True), fast)
     perm = list(range(len(qi)))
     rnd.shuffle(perm)
     perm = np.asarray(perm, np.int64)
