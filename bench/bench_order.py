@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/bench_order.py                 # every job found in bench/out/
     .venv/bin/python bench/bench_order.py kitten60_h0.4   # jobs whose name contains this
+    .venv/bin/python bench/bench_order.py --stages benchy # also CPU time per stage of the ordering
 
 Jobs come from bench/make_jobs.py (bench/out/<mesh>.stl + <mesh>_h*_n*_prusa.gcode). Each job
 runs the same engine twice in one process, in place (no reordering) and ordered, and prints side
@@ -34,7 +35,40 @@ def jobs(filters: list[str]) -> list[tuple[Path, Path]]:
     return found
 
 
-def run_job(gcode: Path, mesh_path: Path) -> dict:
+# The ordering's stages, as order_layer calls them: (module attribute, label).
+STAGES = (("order.split_all", "split"), ("order.constraint_edges", "graph"), ("order.search", "search"),
+          ("order.lift.lift_ploughs", "lift"), ("order.orient", "orient"), ("order.self_plough", "self_plough"),
+          ("order.Contour", "contour"), ("order._near_paths", "near_paths"), ("order._pieces", "pieces"))
+
+
+def stage_timers(cpu: dict) -> list:
+    """Wrap the ordering's stages so each adds its CPU time to cpu[label] (outermost call only:
+    split_all's own _pieces count as splitting). Returns what to put back."""
+    from sublayer.core import order
+    depth = [0]
+    undo = []
+    for attr, label in STAGES:
+        mod = order
+        parts = attr.split(".")[1:]
+        for name in parts[:-1]:
+            mod = getattr(mod, name)
+        inner = getattr(mod, parts[-1])
+
+        def timed(*args, _inner=inner, _label=label, **kwargs):
+            depth[0] += 1
+            c0 = time.process_time()
+            try:
+                return _inner(*args, **kwargs)
+            finally:
+                depth[0] -= 1
+                if depth[0] == 0:
+                    cpu[_label] = cpu.get(_label, 0.0) + time.process_time() - c0
+        setattr(mod, parts[-1], timed)
+        undo.append((mod, parts[-1], inner))
+    return undo
+
+
+def run_job(gcode: Path, mesh_path: Path, stages: bool = False) -> dict:
     from sublayer.core import emit, layers as layers_mod, pipeline
     from sublayer.core import mesh as mesh_mod
     from sublayer.core.config import defaults
@@ -61,7 +95,9 @@ def run_job(gcode: Path, mesh_path: Path) -> dict:
             cpu_order.append(time.process_time() - c0)
 
     pipeline.order_layer = timed
+    stage_cpu: dict = {}
     for reorder in (False, True):
+        undo = stage_timers(stage_cpu) if stages and reorder else []
         t0, c0 = time.perf_counter(), time.process_time()
         out: list[str] = []
         per = []
@@ -76,10 +112,13 @@ def run_job(gcode: Path, mesh_path: Path) -> dict:
             out.extend(r.lines)
             per.append(r.stats)
         total, cpu = time.perf_counter() - t0, time.process_time() - c0
+        for mod, name, inner_fn in undo:
+            setattr(mod, name, inner_fn)
         chk = check_program(parse(out), params, float(cfg["order"]["plough_tolerance"]))
         res[reorder] = {"total": total, "cpu": cpu, "per": per, "check": chk, "lines": len(out)}
     pipeline.order_layer = inner
     res["cpu_order"] = np.array(cpu_order) * 1e3
+    res["stages"] = stage_cpu
     return res
 
 
@@ -112,10 +151,19 @@ def report(name: str, r: dict) -> list[str]:
         f"(deepest {co['drag_max']:.3f} mm)",
         f"  lines                 in place {a['lines']:,}, ordered {o['lines']:,} ({o['lines'] / max(1, a['lines']):.2f} x)",
     ]
+    if r.get("stages"):
+        st = r["stages"]
+        # With the timers on, the total carries their own small cost too.
+        rest = r["cpu_order"].sum() / 1e3 - sum(st.values())
+        rows.append("  order CPU by stage    " + ", ".join(f"{k} {v:.2f} s" for k, v in
+                                                        sorted(st.items(), key=lambda kv: -kv[1]))
+                    + f", rest {rest:.2f} s")
     return rows
 
 
 def main(argv: list[str]) -> int:
+    stages = "--stages" in argv
+    argv = [a for a in argv if a != "--stages"]
     found = jobs(argv)
     if not found:
         print("no jobs in bench/out/: run bench/make_jobs.py first", file=sys.stderr)
@@ -123,7 +171,7 @@ def main(argv: list[str]) -> int:
     cpu = subprocess.run(["sh", "-c", "lscpu | grep 'Model name'"], capture_output=True, text=True).stdout.strip()
     print(f"machine: {os.cpu_count()} cores, {cpu.split(':', 1)[-1].strip()}")
     for g, m in found:
-        r = run_job(g, m)
+        r = run_job(g, m, stages)
         print("\n".join(report(g.stem, r)), flush=True)
     return 0
 
