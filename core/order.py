@@ -888,12 +888,12 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
             i = int(c.argmin())
             m = c[i]
             if m < inf:
-                tie = np.flatnonzero(c == m)
+                tie = np.nonzero(c == m)[0]
                 if len(tie) > 1:
                     # argmin: the first of equal distances, the lowest node, forward first.
                     i = int(tie[np.argmin(d[tie])])
                 return [(float(m), float(d[i]), i >> 1, i & 1)]
-        k = np.flatnonzero(zok == 0.0)
+        k = np.nonzero(zok == 0.0)[0]
         if len(k) == 0:
             return []
         ck = np.where(close[k], 0.0, base_g[k])
@@ -918,10 +918,9 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
         cur = st["cur"]
         if d > D:
             # A gap made: its ends' neighbourhoods are free from now on (what they were is
-            # kept for the undo, in the order it changed).
+            # kept for the undo, in the order it changed: no count of gaps needed).
             for b in (nbrs[2 * j + ori], nbrs[cur] if cur >= 0 else start_nb):
                 bumped.append((b, base_g[b], bz[b]))
-                free[b] += 1
                 base_g[b] = 0.0
                 bz[b] = zok[b]
         lost = 0
@@ -939,7 +938,6 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
         # apply's steps undone in reverse order.
         j, cur, c, bumped, lost = undo_log.pop()
         for b, old_base, old_bz in bumped[::-1]:
-            free[b] -= 1
             base_g[b] = old_base
             bz[b] = old_bz
         for t in succ[j]:
