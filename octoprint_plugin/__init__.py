@@ -183,8 +183,7 @@ class SublayerPlugin(
                 self._waiting[path] = names
             self._send({"type": "waiting", "path": path, "objects": names})
             return
-        if not self._already_tried(path, mesh):
-            self.queue_processing(path, mesh)
+        self.queue_processing(path, mesh, once=True)
 
     def _on_mesh_added(self, mesh: str) -> None:
         files = self._files()
@@ -200,10 +199,8 @@ class SublayerPlugin(
             chosen = self._meta(path).get("chosen_mesh")
             if chosen and chosen != mesh:
                 continue
-            if self._already_tried(path, mesh):
-                continue
             if self._file_manager.file_exists(LOCAL, path) and not self._is_processed(path):
-                self.queue_processing(path, mesh)
+                self.queue_processing(path, mesh, once=True)
 
     def _pair_stamp(self, gcode: str, mesh: str) -> tuple:
         """The pair as files on disk: a re-upload of either changes it."""
@@ -215,13 +212,6 @@ class SublayerPlugin(
             except OSError:
                 stamp += [None, None]
         return tuple(stamp)
-
-    def _already_tried(self, gcode: str, mesh: str) -> bool:
-        """The upload of a pair fires FileAdded for both files, in either order: the second event
-        must not process (or fail) the same pair again."""
-        with self._lock:
-            tried = self._tried.get(gcode)
-        return tried is not None and tried == self._pair_stamp(gcode, mesh)
 
     def _output_for(self, path: str) -> str:
         naming = self._settings.get(["output_naming"])
@@ -240,8 +230,11 @@ class SublayerPlugin(
 
     # ~~ processing
 
-    def queue_processing(self, path: str, mesh: str) -> bool:
-        """Queue path (a local G-code) for processing with mesh; False if already queued."""
+    def queue_processing(self, path: str, mesh: str, once: bool = False) -> bool:
+        """Queue path (a local G-code) for processing with mesh; False if already queued, or,
+        with once, if this very pair of files was queued before. The upload of a pair fires
+        FileAdded for both files, in either order and on different threads: checking and
+        recording the pair under one lock lets only the first of the two events through."""
         job = Job(
             location=LOCAL,
             gcode=path,
@@ -250,9 +243,12 @@ class SublayerPlugin(
             config=self._core_config(),
             transform=self._settings.get(["transform"]) or "auto",
         )
+        stamp = self._pair_stamp(path, mesh)
         with self._lock:
+            if once and self._tried.get(path) == stamp:
+                return False
             self._waiting.pop(path, None)
-            self._tried[path] = self._pair_stamp(path, mesh)
+            self._tried[path] = stamp
         queued = self._worker.submit(path, lambda: self._run(job))
         if queued:
             self._logger.info("Queued %s with mesh %s -> %s", path, mesh, job.output)

@@ -389,6 +389,43 @@ def test_bad_setting_names_the_key(fresh):
     assert not fresh.fm.file_exists("local", "wedge10.aa.gcode")
 
 
+def test_the_two_events_of_one_uploaded_pair_queue_it_once_even_at_the_same_time(fresh):
+    import threading
+    fresh.settings.set(["plugins", "sublayer", "auto_process"], False)
+    fresh.add(WEDGE_MESH, "wedge10.stl")
+    fresh.add(WEDGE_GCODE, "wedge10.gcode")
+    fresh.settle()
+    fresh.settings.set(["plugins", "sublayer", "auto_process"], True)
+    plugin = fresh.plugin
+    submitted = []
+    submit = plugin._worker.submit
+
+    def record(key, fn):           # a job that failed at once is no longer "already queued"
+        submitted.append(key)
+        return submit(key, fn)
+
+    plugin._worker.submit = record
+    try:
+        # Both FileAdded events of an upload, at once on their threads: one job.
+        threads = [threading.Thread(target=plugin._on_gcode_added, args=("wedge10.gcode",)),
+                   threading.Thread(target=plugin._on_mesh_added, args=("wedge10.stl",))]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(10)
+        fresh.settle()
+        # The check and the record are one step: another look at the same pair is refused.
+        assert not plugin.queue_processing("wedge10.gcode", "wedge10.stl", once=True)
+    finally:
+        plugin._worker.submit = submit
+    assert submitted == ["wedge10.gcode"], fresh.messages
+    assert len(fresh.of_type("done")) == 1
+    # An explicit request processes the same pair again.
+    assert plugin.queue_processing("wedge10.gcode", "wedge10.stl")
+    fresh.settle()
+    assert len(fresh.of_type("done")) == 2
+
+
 def test_auto_process_off_and_live_mode_leave_uploads_alone(fresh):
     fresh.settings.set(["plugins", "sublayer", "auto_process"], False)
     fresh.add(WEDGE_MESH, "wedge10.stl")
