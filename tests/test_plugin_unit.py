@@ -389,13 +389,18 @@ def test_bad_setting_names_the_key(fresh):
     assert not fresh.fm.file_exists("local", "wedge10.aa.gcode")
 
 
-def test_the_two_events_of_one_uploaded_pair_queue_it_once_even_at_the_same_time(fresh):
-    import threading
+def _pair_added_unprocessed(fresh) -> None:
+    """The wedge pair uploaded with auto-processing off, then auto-processing on again."""
     fresh.settings.set(["plugins", "sublayer", "auto_process"], False)
     fresh.add(WEDGE_MESH, "wedge10.stl")
     fresh.add(WEDGE_GCODE, "wedge10.gcode")
     fresh.settle()
     fresh.settings.set(["plugins", "sublayer", "auto_process"], True)
+
+
+def test_the_two_events_of_one_uploaded_pair_queue_it_once_even_at_the_same_time(fresh):
+    import threading
+    _pair_added_unprocessed(fresh)
     plugin = fresh.plugin
     submitted = []
     submit = plugin._worker.submit
@@ -427,11 +432,7 @@ def test_the_two_events_of_one_uploaded_pair_queue_it_once_even_at_the_same_time
 
 
 def test_auto_process_off_and_live_mode_leave_uploads_alone(fresh):
-    fresh.settings.set(["plugins", "sublayer", "auto_process"], False)
-    fresh.add(WEDGE_MESH, "wedge10.stl")
-    fresh.add(WEDGE_GCODE, "wedge10.gcode")
-    fresh.settle()
-    fresh.settings.set(["plugins", "sublayer", "auto_process"], True)
+    _pair_added_unprocessed(fresh)
     fresh.settings.set(["plugins", "sublayer", "mode"], "live")
     fresh.add(WEDGE_GCODE, "wedge10b.gcode")
     fresh.settle()
