@@ -29,6 +29,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from timing import timed
+
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "bench" / "out"
 JOBS = [  # (label, gcode, mesh)
@@ -55,15 +57,7 @@ def child(gcode: str, mesh: str, backend: str, clock: str, cpu: int) -> dict:
     from sublayer.core import mesh as mesh_mod, pipeline
     t_import = time.perf_counter() - (c_start if clock == "cpu" else t_start)
     load = {}
-    orig = mesh_mod.load_mesh
-
-    def timed_load(*a, **k):
-        t = time.perf_counter()
-        try:
-            return orig(*a, **k)
-        finally:
-            load["t"] = time.perf_counter() - t
-    mesh_mod.load_mesh = timed_load
+    mesh_mod.load_mesh = timed(mesh_mod.load_mesh, lambda dt: load.__setitem__("t", dt))
     fd, out = tempfile.mkstemp(suffix=".gcode")
     os.close(fd)
     try:

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from timing import timed
+
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "bench" / "out"
 
@@ -54,7 +56,7 @@ def stage_timers(cpu: dict) -> list:
             mod = getattr(mod, name)
         inner = getattr(mod, parts[-1])
 
-        def timed(*args, _inner=inner, _label=label, **kwargs):
+        def staged(*args, _inner=inner, _label=label, **kwargs):
             depth[0] += 1
             c0 = time.process_time()
             try:
@@ -63,7 +65,7 @@ def stage_timers(cpu: dict) -> list:
                 depth[0] -= 1
                 if depth[0] == 0:
                     cpu[_label] = cpu.get(_label, 0.0) + time.process_time() - c0
-        setattr(mod, parts[-1], timed)
+        setattr(mod, parts[-1], staged)
         undo.append((mod, parts[-1], inner))
     return undo
 
@@ -86,15 +88,7 @@ def run_job(gcode: Path, mesh_path: Path, stages: bool = False) -> dict:
     # CPU time of the ordering alone (robust to a shared machine's load): wrap the engine's hook.
     cpu_order: list[float] = []
     inner = pipeline.order_layer
-
-    def timed(*args, **kwargs):
-        c0 = time.process_time()
-        try:
-            return inner(*args, **kwargs)
-        finally:
-            cpu_order.append(time.process_time() - c0)
-
-    pipeline.order_layer = timed
+    pipeline.order_layer = timed(inner, cpu_order.append, time.process_time)
     stage_cpu: dict = {}
     for reorder in (False, True):
         undo = stage_timers(stage_cpu) if stages and reorder else []
