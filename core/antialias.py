@@ -114,7 +114,7 @@ def empty(z: float, h: float) -> PathSet:
                                                                       "touched": 0})
 
 
-def _hold_covered(xyz: np.ndarray, off: np.ndarray, top: np.ndarray, delta: np.ndarray, caster,
+def _hold_covered(xyz: np.ndarray, path_of_v: np.ndarray, top: np.ndarray, delta: np.ndarray, caster,
                   z: float, hi: float, h: float, top_nz: float) -> np.ndarray:
     """Where a path leaves the surface upward (the surface rises above the slab, within the
     next layer's reach), the run of vertices from there on is held at the slab's top instead of
@@ -125,8 +125,7 @@ def _hold_covered(xyz: np.ndarray, off: np.ndarray, top: np.ndarray, delta: np.n
     where the drop was. Only runs that continue the surface along the path are held: an island
     under the next layer would make two drops instead of none."""
     nv = len(xyz)
-    path_of_v = np.repeat(np.arange(len(off) - 1), np.diff(off))
-    on_top = np.zeros(len(off) - 1, bool)
+    on_top = np.zeros(int(path_of_v[-1]) + 1 if nv else 0, bool)
     on_top[path_of_v[top]] = True
     cand = np.nonzero(on_top[path_of_v] & ~top)[0]
     if len(cand) == 0:
@@ -234,8 +233,9 @@ def displace(program: Program, a: int, b: int, z: float, h: float, caster, param
     delta = np.where(top, np.nan_to_num(dz), 0.0)
     delta = np.clip(delta, lo, hi)
     delta[np.abs(delta) < 1e-6] = 0.0
+    path_of_v = np.repeat(np.arange(n_paths), np.diff(off))
     if params.hold:
-        delta = _hold_covered(xyz, off, top, delta, caster, z, hi, h, params.top_nz)
+        delta = _hold_covered(xyz, path_of_v, top, delta, caster, z, hi, h, params.top_nz)
 
     # Thickness below: a raised bead of the previous layer makes this one thinner.
     raised_below = np.zeros(nv)
@@ -264,7 +264,6 @@ def displace(program: Program, a: int, b: int, z: float, h: float, caster, param
     # Which paths changed at all.
     changed_v = (np.abs(delta) > 1e-6) | (raised_below > 1e-6)
     touched = np.zeros(n_paths, bool)
-    path_of_v = np.repeat(np.arange(n_paths), np.diff(off))
     np.logical_or.at(touched, path_of_v, changed_v)
 
     # Merge pieces back where nothing varies: flat runs at one height and thickness, same feed.
