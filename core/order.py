@@ -93,7 +93,8 @@ def _turn(ps: PathSet) -> np.ndarray:
 
 def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float, own: float, step: float,
                        ident: np.ndarray | None = None, arc: np.ndarray | None = None, sample: float = 0.0,
-                       keys: tuple[np.ndarray, np.ndarray] | None = None, own_only: bool = False):
+                       keys: tuple[np.ndarray, np.ndarray] | None = None, own_only: bool = False,
+                       wanted: float | None = None):
     """Pairs (position, segment start vertex, dz, distance) of the samples of `paths` (every
     vertex and every segment's mid-point; a position is a vertex index, +0.5 for a mid-point)
     against the segments of `paths` within e, at the segment's nearest point (local minima of
@@ -104,7 +105,9 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     say which original path and where on it a vertex was, when ps holds pieces of paths.
     keys = (as a sample, as a neighbour), one per path of ps: a sample is not paired with a
     path whose neighbour key equals its own sample key (pairs the caller would drop); with
-    own_only, a sample is paired with its own path only."""
+    own_only, a sample is paired with its own path only. wanted: the caller looks only at pairs
+    with |dz| > wanted (the others may or may not be returned), which bounds the reach by the
+    heights the paths span (see _wanted_reach)."""
     off = ps.off
     counts = np.diff(off)[paths]
     z = np.zeros(0, np.int64)
@@ -130,6 +133,12 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     q_path = path_of_v[np.concatenate([verts, segs[rep]])]
     skip = None if keys is None else (np.asarray(keys[0])[q_path], np.asarray(keys[1])[path_of_v[segs]])
     only = (q_path, path_of_v[segs]) if own_only else None
+    if wanted is not None:
+        zv = xyz[verts, 2]
+        e = _wanted_reach(e, float(zv.max() - zv.min()), wanted, params)
+        if e <= 0.0:
+            z = np.zeros(0, np.int64)
+            return np.zeros(0), z, np.zeros(0), np.zeros(0), np.zeros(0)
     qi, si, d, t = interference.closest_pairs(qxyz[:, :2], xyz[segs, :2], xyz[segs + 1, :2], e, step, skip, only)
     # segs is sorted: a segment's successor along its path, if chosen, is the next one.
     follows = segs[1:] == segs[:-1] + 1
@@ -178,6 +187,18 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     return q[far], g[far], dz[far], d[far], t[far]
 
 
+def _wanted_reach(e: float, span: float, wanted: float, params: Params) -> float:
+    """The reach within which a pair can have |dz| > wanted when no two heights differ by more
+    than `span`: |dz| = |raw| - surface(d) <= span - surface(d), and the nozzle's surface rises
+    past span - wanted at (tau + w)/2 + (span - wanted) cot(alpha). 0: no pair can. Every pair
+    beyond it is unwanted, and leaving it out changes no pair within it: local_nearest drops a
+    pair only for an adjoining one at least as close (1e-9), which is within the reach too."""
+    if span <= wanted:
+        return 0.0
+    cot = 1.0 / math.tan(math.radians(params.alpha_deg))
+    return min(e, (params.tau + params.w) / 2.0 + (span - wanted) * cot + 1e-6)
+
+
 def split_paths(ps: PathSet, paths: np.ndarray, params: Params, band: float,
                 ident: np.ndarray | None = None, arc: np.ndarray | None = None,
                 key: np.ndarray | None = None, n_cut: int | None = None) -> np.ndarray:
@@ -193,7 +214,7 @@ def split_paths(ps: PathSet, paths: np.ndarray, params: Params, band: float,
     e = interference.eps(params.w, params.tau, params.alpha_deg, ps.h)
     own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
     v, g, dz, d, t = interference_pairs(ps, paths, params, e, own, e / 2, ident, arc,
-                                        keys=_fixed_keys(len(ps), n_cut))
+                                        keys=_fixed_keys(len(ps), n_cut), wanted=band)
     off = ps.off
     path_of_v = np.repeat(np.arange(len(ps)), np.diff(off))
     vi = np.floor(v).astype(np.int64)
@@ -283,7 +304,8 @@ def self_plough(ps: PathSet, paths: np.ndarray, params: Params, band: float) -> 
     e = interference.eps(params.w, params.tau, params.alpha_deg, ps.h)
     own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
     # Only a path's pairs with itself count here.
-    v, g, dz, _, t = interference_pairs(ps, paths, params, e, own, e / 2, sample=params.w / 2, own_only=True)
+    v, g, dz, _, t = interference_pairs(ps, paths, params, e, own, e / 2, sample=params.w / 2, own_only=True,
+                                        wanted=2 * band)
     path_of_v = np.repeat(np.arange(len(ps)), np.diff(ps.off))
     pv = path_of_v[np.floor(v).astype(np.int64)]
     same = pv == path_of_v[g]
@@ -521,7 +543,7 @@ def constraint_edges(pieces: PathSet, params: Params, band: float, n_touched: in
     e = interference.eps(params.w, params.tau, params.alpha_deg, pieces.h)
     own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
     v, g, dz, _, _ = interference_pairs(pieces, np.arange(n), params, e, own, e / 2, sample=params.w / 2,
-                                        keys=_fixed_keys(n, n_touched, same=True))
+                                        keys=_fixed_keys(n, n_touched, same=True), wanted=band)
     if n == 0 or len(v) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), 0, np.zeros(0)
     path_of_v = np.repeat(np.arange(n), np.diff(pieces.off))

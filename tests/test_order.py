@@ -669,3 +669,45 @@ def test_a_subset_keeps_each_segments_extrusion_and_feed_either_way_round(picks)
             s_end = src[i] if not rev else src[3 - i]
             assert out.e[sl][i] == e[s_end] and out.f[sl][i] == f[s_end]
         assert out.f[sl][0] == (f[src[-1]] if rev else f[src[0]])
+
+
+def random_pathset(seed: int, n_paths: int, span: float, h: float = 0.4, roles=("infill",)) -> antialias.PathSet:
+    """Zigzags and walks of short segments, close together, with heights within span of z."""
+    rng = np.random.default_rng(seed)
+    xyz, off = [], [0]
+    for k in range(n_paths):
+        m = int(rng.integers(2, 14))
+        start = rng.uniform(0, 4, 2)
+        steps = rng.normal(0, 0.5, (m - 1, 2)) + np.array([0.3, 0.0])
+        pts = np.vstack([start, start + np.cumsum(steps, axis=0)])
+        if rng.random() < 0.3 and m > 3:
+            pts[2] = pts[1]             # a zero-length segment
+        z = 1.0 + rng.uniform(0, span, m) * (rng.random() < 0.8)
+        xyz.append(np.column_stack([pts, z]))
+        off.append(off[-1] + m)
+    xyz = np.vstack(xyz)
+    n = len(xyz)
+    return antialias.PathSet(1.0, h, np.arange(n_paths), np.arange(n_paths) + 1, np.array(off), xyz, np.zeros(n),
+                             np.full(n, 0.05), np.full(n, 1200.0), np.ones(n_paths, bool),
+                             [roles[k % len(roles)] for k in range(n_paths)], {})
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 10_000), st.integers(1, 7), st.floats(0.0, 0.45), st.sampled_from([0.0, 0.01, 0.02, 0.05]),
+       st.booleans())
+def test_interference_pairs_reach_bound_keeps_every_wanted_pair(seed, n_paths, span, wanted, sampled):
+    """With `wanted`, interference_pairs pairs within the reach the heights allow: every pair
+    with |dz| > wanted is still there, with the same dz, distance and parameter, in the same
+    order, as when pairing within the full eps."""
+    params = Params()
+    ps = random_pathset(seed, n_paths, span)
+    e = interference.eps(params.w, params.tau, params.alpha_deg, ps.h)
+    own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
+    paths = np.arange(len(ps))
+    kw = {"sample": params.w / 2} if sampled else {}
+    full = order.interference_pairs(ps, paths, params, e, own, e / 2, **kw)
+    got = order.interference_pairs(ps, paths, params, e, own, e / 2, wanted=wanted, **kw)
+    keep_f = np.abs(full[2]) > wanted
+    keep_g = np.abs(got[2]) > wanted
+    for a, b in zip(full, got):
+        assert np.array_equal(a[keep_f], b[keep_g])
