@@ -33,7 +33,7 @@ import numpy as np
 from . import emit, interference, lift
 from .antialias import Params, PathSet
 from .gcode import ARC, MOVE, Program
-from .spatial import PointGrid
+from .spatial import PointGrid, SegmentGrid
 
 DEFAULTS = {"enabled": True, "time_budget": 100, "seam_distance": 4.0,
             "reverse_perimeters": False, "plough_tolerance": 0.02, "min_piece": 2.0,
@@ -94,7 +94,8 @@ def _turn(ps: PathSet) -> np.ndarray:
 def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float, own: float, step: float,
                        ident: np.ndarray | None = None, arc: np.ndarray | None = None, sample: float = 0.0,
                        keys: tuple[np.ndarray, np.ndarray] | None = None, own_only: bool = False,
-                       wanted: float | None = None):
+                       wanted: float | None = None, vertices: bool = True, grid: SegmentGrid | None = None,
+                       stash: dict | None = None):
     """Pairs (position, segment start vertex, dz, distance) of the samples of `paths` (every
     vertex and every segment's mid-point; a position is a vertex index, +0.5 for a mid-point)
     against the segments of `paths` within e, at the segment's nearest point (local minima of
@@ -107,12 +108,15 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     path whose neighbour key equals its own sample key (pairs the caller would drop); with
     own_only, a sample is paired with its own path only. wanted: the caller looks only at pairs
     with |dz| > wanted (the others may or may not be returned), which bounds the reach by the
-    heights the paths span (see _wanted_reach)."""
+    heights the paths span (see _wanted_reach). vertices=False: the samples inside the segments
+    only. grid: the SegmentGrid of these paths' segments a call on the same ps, paths and reach
+    made (in stash["grid"], with its pairs in stash["pairs"]): a caller pairing other samples of
+    the same pieces builds no second one."""
     off = ps.off
     counts = np.diff(off)[paths]
     z = np.zeros(0, np.int64)
     if len(paths) == 0 or counts.sum() == 0:
-        return np.zeros(0), z, np.zeros(0), np.zeros(0)
+        return np.zeros(0), z, np.zeros(0), np.zeros(0), np.zeros(0)
     starts = off[:-1][paths]
     verts = np.repeat(starts, counts) + (np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts))
     path_of_v = np.repeat(np.arange(len(ps)), np.diff(off))
@@ -128,18 +132,24 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     rep = np.repeat(np.arange(len(segs)), nin)
     kk = np.arange(nin.sum()) - np.repeat(np.cumsum(nin) - nin, nin)
     fr = (kk + 0.5) / nin[rep]
-    pos = np.concatenate([verts.astype(float), segs[rep] + fr])
-    qxyz = np.vstack([xyz[verts], xyz[segs[rep]] + (xyz[segs[rep] + 1] - xyz[segs[rep]]) * fr[:, None]])
-    q_path = path_of_v[np.concatenate([verts, segs[rep]])]
+    qv_in = verts if vertices else verts[:0]
+    pos = np.concatenate([qv_in.astype(float), segs[rep] + fr])
+    qxyz = np.vstack([xyz[qv_in], xyz[segs[rep]] + (xyz[segs[rep] + 1] - xyz[segs[rep]]) * fr[:, None]])
+    q_path = path_of_v[np.concatenate([qv_in, segs[rep]])]
     skip = None if keys is None else (np.asarray(keys[0])[q_path], np.asarray(keys[1])[path_of_v[segs]])
     only = (q_path, path_of_v[segs]) if own_only else None
     if wanted is not None:
         zv = xyz[verts, 2]
         e = _wanted_reach(e, float(zv.max() - zv.min()), wanted, params)
         if e <= 0.0:
-            z = np.zeros(0, np.int64)
             return np.zeros(0), z, np.zeros(0), np.zeros(0), np.zeros(0)
-    qi, si, d, t = interference.closest_pairs(qxyz[:, :2], xyz[segs, :2], xyz[segs + 1, :2], e, step, skip, only)
+    if len(qxyz) == 0 or len(segs) == 0:
+        return np.zeros(0), z, np.zeros(0), np.zeros(0), np.zeros(0)
+    if grid is None:
+        grid = SegmentGrid(xyz[segs, :2], xyz[segs + 1, :2], e)
+    if stash is not None:
+        stash["grid"] = grid
+    qi, si, d, t = grid.closest(qxyz[:, :2], skip=skip, only=only)
     # segs is sorted: a segment's successor along its path, if chosen, is the next one.
     follows = segs[1:] == segs[:-1] + 1
     nxt_ok = np.concatenate([follows, [False]])
@@ -182,9 +192,10 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
         q_arc = np.where(qk > qvk, arc[qvk] + (qk - qvk) * (arc[np.minimum(qvk + 1, nv - 1)] - arc[qvk]), arc[qvk])
         b_arc = arc[gk] + np.sign(arc[gk + 1] - arc[gk]) * t[ks] * seg_len
         far[ks] = np.abs(q_arc - b_arc) >= own
-    if far.all():
-        return q, g, dz, d, t
-    return q[far], g[far], dz[far], d[far], t[far]
+    out = (q, g, dz, d, t) if far.all() else (q[far], g[far], dz[far], d[far], t[far])
+    if stash is not None:
+        stash["pairs"] = out
+    return out
 
 
 def _wanted_reach(e: float, span: float, wanted: float, params: Params) -> float:
@@ -201,7 +212,8 @@ def _wanted_reach(e: float, span: float, wanted: float, params: Params) -> float
 
 def split_paths(ps: PathSet, paths: np.ndarray, params: Params, band: float,
                 ident: np.ndarray | None = None, arc: np.ndarray | None = None,
-                key: np.ndarray | None = None, n_cut: int | None = None) -> np.ndarray:
+                key: np.ndarray | None = None, n_cut: int | None = None, wanted: float | None = None,
+                stash: dict | None = None) -> np.ndarray:
     """Cut positions (fractional vertex indices of ps, strictly inside a path) that remove the
     height-order flips of `paths` against their neighbours and their self-ploughing.
 
@@ -210,11 +222,13 @@ def split_paths(ps: PathSet, paths: np.ndarray, params: Params, band: float,
     piece of it would otherwise close a cycle through the neighbour's own order.
 
     Paths from index n_cut on are fixed neighbours (untouched: flat at the layer's Z), never
-    cut: a pair of two of them can say nothing and is not computed."""
+    cut: a pair of two of them can say nothing and is not computed. wanted (<= band): pair down
+    to this |dz| (more pairs, the same cuts); stash: see interference_pairs."""
     e = interference.eps(params.w, params.tau, params.alpha_deg, ps.h)
     own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
     v, g, dz, d, t = interference_pairs(ps, paths, params, e, own, e / 2, ident, arc,
-                                        keys=_fixed_keys(len(ps), n_cut), wanted=band)
+                                        keys=_fixed_keys(len(ps), n_cut), wanted=band if wanted is None else wanted,
+                                        stash=stash)
     off = ps.off
     path_of_v = np.repeat(np.arange(len(ps)), np.diff(off))
     vi = np.floor(v).astype(np.int64)
@@ -346,12 +360,15 @@ def orient(ps: PathSet, paths: np.ndarray, params: Params, band: float,
 # ---- the height-constraint graph ----------------------------------------------------------
 
 def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, rounds: int = 2,
-              fixed: np.ndarray | None = None, min_len: float = 0.0) -> list:
+              fixed: np.ndarray | None = None, min_len: float = 0.0, graph_band: float | None = None,
+              stash: dict | None = None) -> list:
     """Split until no height order flips (or `rounds` passes): each pass works on the pieces of
     the last as separate polylines, because a cut makes new path ends whose neighbours see them.
     A cut inside a segment adds a vertex there. `fixed` paths (the untouched ones) are
     neighbours that are never cut. Returns the runs (path, a, b): pieces of path between
-    fractional vertex positions a < b of ps."""
+    fractional vertex positions a < b of ps. With a stash, when the last pass cut nothing, its
+    pieces (runs + fixed: what constraint_edges is given), their grid and vertex pairs (paired
+    down to graph_band) are put in it for the graph."""
     runs = [(int(p), float(ps.off[p]), float(ps.off[p + 1] - 1)) for p in paths.tolist()
             if ps.off[p + 1] - ps.off[p] >= 2]
     path_of_v = np.repeat(np.arange(len(ps)), np.diff(ps.off))
@@ -360,11 +377,14 @@ def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, round
     for _ in range(rounds):
         cur, pmap = _pieces(ps, runs + fixed_runs)
         orig = path_of_v[np.clip(np.floor(pmap).astype(np.int64), 0, len(path_of_v) - 1)]
-        cuts = split_paths(cur, np.arange(len(cur)), params, band, key=orig, n_cut=len(runs))
-        if len(cuts) == 0:
-            break
+        st: dict | None = {} if stash is not None else None
+        cuts = split_paths(cur, np.arange(len(cur)), params, band, key=orig, n_cut=len(runs),
+                           wanted=None if graph_band is None else min(band, graph_band), stash=st)
         new_runs = cut_runs(runs, pmap, cur.off, cuts, arc, min_len)
+        # cut_runs hands back runs it did not cut as they were: the same count, the same runs.
         if len(new_runs) == len(runs):
+            if st is not None:
+                stash.update(st, pieces=cur)
             break
         runs = new_runs
     return runs
@@ -386,6 +406,14 @@ def _near_paths(ps: PathSet, touched: np.ndarray, others: np.ndarray, r: float) 
     hit = np.zeros(len(ps), bool)
     hit[path_of_v[ov[qi]]] = True
     return np.nonzero(hit)[0]
+
+
+def _head(ps: PathSet, n: int) -> PathSet:
+    """The first n paths of a PathSet made by _pieces: what _pieces makes of the first n runs
+    (each run's rows depend on that run alone)."""
+    k = int(ps.off[n])
+    return PathSet(ps.z, ps.h, ps.line_start[:n], ps.line_stop[:n], ps.off[:n + 1], ps.xyz[:k], ps.delta[:k],
+                   ps.e[:k], ps.f[:k], ps.touched[:n], ps.role[:n], {})
 
 
 def _whole(ps: PathSet, paths: np.ndarray | None) -> list:
@@ -534,16 +562,29 @@ def _pieces(ps: PathSet, runs: list) -> tuple[PathSet, np.ndarray]:
                    np.ones(len(runs), bool), roles, {}), pos
 
 
-def constraint_edges(pieces: PathSet, params: Params, band: float, n_touched: int | None = None):
+def constraint_edges(pieces: PathSet, params: Params, band: float, n_touched: int | None = None,
+                     pre: dict | None = None):
     """Edges A -> B (A lower: print A first) between the pieces, the number of piece pairs
     whose two sides disagree (2-cycles, decided by the larger height difference) and each
     edge's weight (how deep the plough would be if it were violated, mm). Pieces from index
-    n_touched on are untouched (flat at the layer's Z): no edge joins two of them."""
+    n_touched on are untouched (flat at the layer's Z): no edge joins two of them. pre: what
+    split_all stashed for these very pieces (their grid, and their vertices' pairs down to
+    band): only the samples inside the segments are paired here."""
     n = len(pieces)
     e = interference.eps(params.w, params.tau, params.alpha_deg, pieces.h)
     own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
-    v, g, dz, _, _ = interference_pairs(pieces, np.arange(n), params, e, own, e / 2, sample=params.w / 2,
-                                        keys=_fixed_keys(n, n_touched, same=True), wanted=band)
+    keys = _fixed_keys(n, n_touched, same=True)
+    if pre is not None and "pairs" in pre:
+        # A sample's pairs do not depend on the other samples: the vertices' are the split's
+        # (its pairs with its own piece, left out here, are dropped below).
+        pv, pg, pdz = pre["pairs"][:3]
+        at_v = pv == np.floor(pv)
+        v, g, dz, _, _ = interference_pairs(pieces, np.arange(n), params, e, own, e / 2, sample=params.w / 2,
+                                            keys=keys, wanted=band, vertices=False, grid=pre.get("grid"))
+        v, g, dz = np.concatenate([pv[at_v], v]), np.concatenate([pg[at_v], g]), np.concatenate([pdz[at_v], dz])
+    else:
+        v, g, dz, _, _ = interference_pairs(pieces, np.arange(n), params, e, own, e / 2, sample=params.w / 2,
+                                            keys=keys, wanted=band)
     if n == 0 or len(v) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), 0, np.zeros(0)
     path_of_v = np.repeat(np.arange(n), np.diff(pieces.off))
@@ -1143,13 +1184,17 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         # touched and untouched neighbours); order by anything beyond half of it.
         un = pin[~ps.touched[pin]]
         near = _near_paths(ps, tin, un, interference.eps(params.w, params.tau, params.alpha_deg, ps.h) + params.w)
+        stash: dict = {}
         runs = split_all(ps, tin, params, max(2 * band, float(cfg["split_depth"])), fixed=near,
-                         min_len=float(cfg["min_piece"]) * params.w)
-        fixed_runs = _whole(ps, near)
+                         min_len=float(cfg["min_piece"]) * params.w, graph_band=band, stash=stash)
         nT = len(runs)
-        allp, pmap = _pieces(ps, runs + fixed_runs)
-        src_e, dst_e, conflicts, wts = constraint_edges(allp, params, band, nT)
-        pieces, _ = _pieces(ps, runs)
+        if "pieces" in stash:
+            allp = stash["pieces"]
+            src_e, dst_e, conflicts, wts = constraint_edges(allp, params, band, nT, pre=stash)
+        else:
+            allp, _ = _pieces(ps, runs + _whole(ps, near))
+            src_e, dst_e, conflicts, wts = constraint_edges(allp, params, band, nT)
+        pieces = _head(allp, nT)
         # Untouched paths print as the slicer put them; a touched piece lower than one of them
         # goes before them all (with everything it waits on), the rest after.
         early, clash = _early_pieces(nT, src_e, dst_e, wts, 2 * band)

@@ -711,3 +711,38 @@ def test_interference_pairs_reach_bound_keeps_every_wanted_pair(seed, n_paths, s
     keep_g = np.abs(got[2]) > wanted
     for a, b in zip(full, got):
         assert np.array_equal(a[keep_f], b[keep_g])
+
+
+def _same_pathset(a: antialias.PathSet, b: antialias.PathSet) -> None:
+    for name in ("line_start", "line_stop", "off", "xyz", "delta", "e", "f", "touched"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert list(a.role) == list(b.role)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 10_000), st.integers(2, 8), st.integers(0, 3), st.floats(0.0, 0.45))
+def test_the_graph_from_the_splits_stash_is_the_graph_from_scratch(seed, n_paths, n_fixed, span):
+    """When the split's last pass cut nothing, the graph takes its pieces, grid and vertex
+    pairs: the pieces are those _pieces makes, the touched ones what _pieces makes of the runs,
+    and the edges, conflicts and weights are those of pairing every sample from scratch."""
+    params = Params()
+    ps = random_pathset(seed, n_paths, span)
+    fixed = np.arange(max(0, n_paths - n_fixed), n_paths)
+    ps.xyz[np.repeat(np.arange(n_paths), np.diff(ps.off)) >= n_paths - len(fixed), 2] = ps.z
+    touched = np.arange(n_paths - len(fixed))
+    band = 0.01
+    for min_len in (0.0, 1.2):
+        stash: dict = {}
+        runs = order.split_all(ps, touched, params, 2 * band, fixed=fixed, min_len=min_len, graph_band=band,
+                               stash=stash)
+        assert runs == order.split_all(ps, touched, params, 2 * band, fixed=fixed, min_len=min_len)
+        nT = len(runs)
+        allp, _ = order._pieces(ps, runs + order._whole(ps, fixed))
+        if "pieces" in stash:
+            _same_pathset(stash["pieces"], allp)
+            got = order.constraint_edges(stash["pieces"], params, band, nT, pre=stash)
+            want = order.constraint_edges(allp, params, band, nT)
+            assert got[2] == want[2]
+            for a, b in zip((got[0], got[1], got[3]), (want[0], want[1], want[3])):
+                assert np.array_equal(a, b)
+        _same_pathset(order._head(allp, nT), order._pieces(ps, runs)[0])
