@@ -191,10 +191,17 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
         st.e = None
 
     moved_xy = program.moved_xy
+    fold = _fold_targets(program, plan, pset)
+    dead = _dead_travels(program, plan, pset)
     for pos, item in enumerate(plan.items):
         if item[0] == "src":
             realign(item[1])
             for i in range(item[1], item[2]):
+                if i in dead:
+                    # A travel to a path printed elsewhere: the printer stays where it is, and
+                    # the next travel starts from there.
+                    settle(i, *printer())
+                    continue
                 k = program.kind[i]
                 moved = bool(moved_xy[i])
                 if (k == MOVE or k == ARC) and cur["xy"] is not None:
@@ -212,17 +219,19 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
                         # this travel starts from where the printer is.
                         got = beads.need(np.array([cur["xy"]]), np.array([program.xyz[i, :2]]), pos)[0]
                         need = float(got) if np.isfinite(got) else None
-                    if extruding:
+                    if not moved and not program.has_z[i]:
+                        pass                # E or F only: at whatever Z the printer is
+                    elif extruding:
                         if not program.has_z[i] and st.z is not None and abs(st.z - z_before) > 5e-4:
                             emit(f"G1 Z{fmt(z_before, 3)}")
                         st.z = None
                     else:
-                        target = z_before
-                        if need is not None:
-                            target = travel_mod.lift_to(z_before, need, params.clearance)
-                        if st.z is not None:
-                            target = max(target, z_before)
+                        # Never lower than the source's Z; from a raised path's end only
+                        # higher where something in reach is higher still.
                         cz = z_before if st.z is None else st.z
+                        target = max(z_before, cz)
+                        if need is not None:
+                            target = travel_mod.lift_to(target, need, params.clearance)
                         if target > cz + 5e-4:
                             emit(f"G1 Z{fmt(target, 3)}")
                             st.z = target
@@ -239,6 +248,18 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
                             st.z = None
                         elif st.z is not None and abs(st.z - z_after) < 5e-4:
                             st.z = None
+                    text = lines[i]
+                    z_to = fold.get(i)
+                    if z_to is not None and not extruding and not program.has_z[i]:
+                        # The last travel before an extrusion that starts off this Z goes
+                        # there on the way, when the straight line clears everything in reach:
+                        # a Z-only move before (or after) a raised path is the slowest a
+                        # printer makes. Never below the layer's flat beads.
+                        cz = z_before if st.z is None else st.z
+                        z_to = max(z_to, layer_z)
+                        if abs(z_to - cz) > 5e-4 and (need is None or need <= min(cz, z_to) + travel_mod.SKIM):
+                            text = _with_z(text, z_to)
+                            st.z = None if abs(z_to - z_after) < 5e-4 else z_to
                     if program.has_e[i] and not program.rel_e[i]:
                         restore_e(program.e_file[i] - program.de[i])
                     if st.f is not None and "F" not in _code_upper(lines[i]):
@@ -246,6 +267,9 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
                     st.f = None
                     if moved:
                         cur["xy"] = None
+                    out.append(text)
+                    cur["line"] = i
+                    continue
                 elif k == ARC:
                     cur["xy"] = None
                 elif k == SETPOS:
@@ -301,7 +325,144 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
         if st.f is not None:
             emit(f"G1 F{fmt(program.f[b - 1], 1)}")
             st.f = None
+    if len(out) and (b <= a or program.rel_e[a:b].all()) and state.e is None:
+        out = _drop_idle_unretracts(out)
     return out, st
+
+
+_E_ONLY = re.compile(r"^G1\s+E\s*([-+]?(?:\d+\.?\d*|\.\d+))(?:\s+F\s*(\d+\.?\d*|\.\d+))?\s*(?:;.*)?$", re.I)
+_IDLE = re.compile(r"^\s*(?:;.*)?$|^G1\s+F\s*[\d.]+\s*(?:;.*)?$|^M(?:73|117)\b", re.I)
+
+
+def _drop_idle_unretracts(out: list[str]) -> list[str]:
+    """An unretract followed, with nothing moving in between, by a retraction of the same
+    length (a source span's end, then the writer's travel to a reordered path) is no motion at
+    all: both go, the filament stays retracted. Relative E only (the caller checks)."""
+    drop: dict[int, str | None] = {}
+    n = len(out)
+    for i in range(n):
+        m = _E_ONLY.match(out[i].rstrip("\r"))
+        fw = out[i].rstrip("\r").strip().upper() == "G11"
+        if not fw and (m is None or float(m.group(1)) <= 0):
+            continue
+        j = i + 1
+        while j < n and _IDLE.match(out[j].rstrip("\r")):
+            j += 1
+        if j >= n:
+            continue
+        nxt = out[j].rstrip("\r")
+        if fw:
+            if nxt.strip().upper() == "G10":
+                drop[i], drop[j] = None, None
+            continue
+        r = _E_ONLY.match(nxt)
+        if r is not None and abs(float(r.group(1)) + float(m.group(1))) < 1e-6:
+            drop[i] = None
+            # the retraction's feed stays in force for what follows
+            drop[j] = f"G1 F{r.group(2)}" + ("\r" if out[j].endswith("\r") else "") if r.group(2) else None
+    if not drop:
+        return out
+    return [drop[k] if k in drop else line for k, line in enumerate(out) if k not in drop or drop[k] is not None]
+
+
+def _fold_targets(program: Program, plan: Plan, pset: PathSet) -> dict[int, float]:
+    """Source travels that are the last XY move before an extrusion, with the Z that extrusion
+    starts at: the source's Z, or the first vertex of the in-place path that follows the span."""
+    out: dict[int, float] = {}
+    kind, moved, has_z, de = program.kind, program.moved_xy, program.has_z, program.de
+    items = plan.items
+    for k, it in enumerate(items):
+        if it[0] != "src":
+            continue
+        nxt = None
+        nxt_xy = None
+        if k + 1 < len(items) and items[k + 1][0] == "path":
+            sl = pset.path(items[k + 1][1])
+            if sl.stop > sl.start:
+                nxt, nxt_xy = float(pset.xyz[sl.start, 2]), pset.xyz[sl.start, :2]
+        for i in range(it[2] - 1, it[1] - 1, -1):
+            ki = kind[i]
+            if ki == MOVE:
+                if moved[i]:
+                    if de[i] > 1e-9:
+                        nxt = None if has_z[i] else float(program.start_xyz[i, 2])
+                        nxt_xy = None
+                    else:
+                        # (the next path must start where this travel ends: else the writer
+                        # travels there itself)
+                        if nxt is not None and not has_z[i] and (
+                                nxt_xy is None or np.abs(program.xyz[i, :2] - nxt_xy).max() < 5e-4):
+                            out[i] = nxt
+                        nxt = None
+                elif has_z[i]:
+                    nxt = None          # a Z move: the source sets the Z itself
+            elif ki == ARC or (ki == SETPOS and program.has_z[i]):
+                nxt = None
+    return out
+
+
+def _is_travel(program: Program, i: int) -> bool:
+    return bool(program.kind[i] == MOVE and program.moved_xy[i] and program.de[i] <= 1e-9
+                and not program.has_z[i] and not program.unsafe[i])
+
+
+def _dead_travels(program: Program, plan: Plan, pset: PathSet) -> set[int]:
+    """Source travels whose end nobody uses: the next XY move is another travel, or the paths
+    they led to print elsewhere (the ordering moved them), and they do not follow an extrusion
+    (a slicer's wipe or move inward after a perimeter stays)."""
+    kind, moved, has_z, de = program.kind, program.moved_xy, program.has_z, program.de
+    items = plan.items
+    out: set[int] = set()
+
+    def motion(i: int) -> bool:
+        # E-only and F-only moves are no motion of the head
+        return bool((kind[i] == MOVE and (moved[i] or has_z[i])) or kind[i] == ARC
+                    or (kind[i] == SETPOS and has_z[i]))
+
+    for k, it in enumerate(items):
+        if it[0] != "src":
+            continue
+        s, t = it[1], it[2]
+        # What comes after the span: a move elsewhere (a reordered path not starting here, or
+        # source lines after a gap) leaves this span's last position unused.
+        after_elsewhere = None          # None: the span's end is used, else the XY it is not
+        if k + 1 < len(items):
+            nx = items[k + 1]
+            if nx[0] == "src" and nx[1] > t:
+                after_elsewhere = True
+            elif nx[0] == "path" and nx[2]:
+                sl = pset.path(nx[1])
+                if sl.stop > sl.start:
+                    after_elsewhere = pset.xyz[sl.start, :2]
+        prev_k = items[k - 1] if k > 0 else None
+        # Whether the head's position before the span is that of an extrusion just printed.
+        head_after_extrusion = prev_k is not None and (
+            (prev_k[0] == "path" and not prev_k[2] and int(pset.line_stop[prev_k[1]]) == s)
+            or (prev_k[0] == "src" and prev_k[2] == s and program.extruding[s - 1]))
+        mv = [i for i in range(s, t) if motion(i)]
+        for n, i in enumerate(mv):
+            if not _is_travel(program, i) or program.kind[i] != MOVE:
+                continue
+            if n + 1 < len(mv):
+                if not _is_travel(program, mv[n + 1]):
+                    continue
+            elif after_elsewhere is None or (after_elsewhere is not True and
+                                             np.abs(program.xyz[i, :2] - after_elsewhere).max() < 5e-4):
+                continue
+            if n > 0:
+                # right after an extrusion and not retracted since: a wipe or a move inward
+                before_extr = bool(program.extruding[mv[n - 1]]) and not (
+                    program.has_e[mv[n - 1] + 1:i] & (kind[mv[n - 1] + 1:i] == MOVE)).any()
+            else:
+                before_extr = head_after_extrusion and not (program.has_e[s:i] & (kind[s:i] == MOVE)).any()
+            if not before_extr:
+                out.add(i)
+    return out
+
+
+def _with_z(line: str, z: float) -> str:
+    code, sep, comment = line.partition(";")
+    return code.rstrip() + f" Z{fmt(z, 3)}" + (" ;" + comment if sep else "")
 
 
 def _next_is_full_travel(program: Program, b: int) -> bool:

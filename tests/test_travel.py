@@ -3,6 +3,7 @@ move (absolute XYZ) and checked against what it must clear."""
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 from hypothesis import given, settings
@@ -110,3 +111,117 @@ def test_a_source_travel_after_a_moved_path_clears_what_lies_on_its_real_way():
     # and the lift is there: the travel to (5, 3) runs above A's top.
     t = [i for i in range(a, len(out)) if out.lines[i].startswith("G1 X5 Y3")]
     assert t and out.xyz[t[0], 2] >= z + 0.28 + params.clearance - 1e-6
+
+
+# ---- what the writer leaves out of the source's travels -----------------------------------
+
+def _layer_two(text: str, field):
+    from sublayer.core import antialias, layers
+    from sublayer.core.antialias import Params
+    prog = parse(text)
+    lay = layers.split(prog)
+    a, b, z, h = int(lay.start[1]), int(lay.stop[1]), float(lay.z[1]), float(lay.h[1])
+    params = Params()
+    ps = antialias.displace(prog, a, b, z, h, FieldCaster(field), params)
+    return prog, a, b, z, ps, params
+
+
+def _e_only(lines: list[str]) -> list[float]:
+    return [float(m.group(1)) for m in (re.match(r"^G1 E(-?[\d.]+)", ln) for ln in lines) if m]
+
+
+def test_a_travel_to_a_path_printed_elsewhere_is_left_out_and_one_retraction_serves():
+    from sublayer.core import emit
+    from sublayer.core.interference import check_program
+    # Layer 2: C (untouched), then retracted travels to A (raised, printed last by the plan)
+    # and to B (untouched). The source's travel to A leads nowhere the printer goes next.
+    text = "\n".join([
+        "G90", "M83", "G1 Z0.6 F600", "G1 X-5 Y-10 F9000", "G1 X45 Y-10 E1.5 F1200", "G1 Z1.2 F600",
+        "G1 X30 Y-5 F9000", "G1 X40 Y-5 E0.5 F1200",                                     # C
+        "G1 E-.8 F2100", "G1 X0 Y0 F9000", "G1 E.8 F2100", "G1 X10 Y0 E0.5 F1200",     # A
+        "G1 E-.8 F2100", "G1 X30 Y20 F9000", "G1 E.8 F2100", "G1 X40 Y20 E0.5 F1200",  # B
+        "G1 Z1.8 F600"])
+    field = lambda x, y: np.where(np.abs(y) < 0.5, 0.28, 0.0)
+    prog, a, b, z, ps, params = _layer_two(text, field)
+    A = int(np.nonzero(ps.line_start == 11)[0][0])
+    assert ps.touched[A] and not ps.touched[np.nonzero(ps.line_start == 15)[0][0]]
+    plan = emit.Plan([("src", a, 11), ("src", 12, b - 1), ("path", A, True), ("src", b - 1, b)])
+    lines, _ = emit.write_layer(prog, a, b, ps, plan, params, emit.PrinterState())
+    assert not any(ln.startswith("G1 X0 Y0") for ln in lines[:lines.index("G1 X40 Y20 E0.5 F1200")])
+    # C's end to B: one retraction, not an unretract and a retract in between.
+    c_end, b_start = lines.index("G1 X40 Y-5 E0.5 F1200"), lines.index("G1 X40 Y20 E0.5 F1200")
+    assert _e_only(lines[c_end:b_start]) == [-0.8, 0.8]
+    assert abs(sum(_e_only(lines))) < 1e-9          # every retraction undone
+    out = parse(prog.lines[:a] + lines)
+    assert check_program(out, params, 0.02)["drags"] == 0
+    # Without the plan moving A, the same lines are kept as the slicer wrote them.
+    same, _ = emit.write_layer(prog, a, b, ps, emit.in_place_plan(ps, a, b), params, emit.PrinterState())
+    assert any(ln.startswith("G1 X0 Y0") for ln in same)
+
+
+def test_a_wipe_after_an_extrusion_stays():
+    from sublayer.core import emit
+    # C, then an unretracted move inward (the slicer's wipe) and a retracted travel to A,
+    # which the plan prints last: the wipe's end is unused but it is the slicer's own.
+    text = "\n".join([
+        "G90", "M83", "G1 Z0.6 F600", "G1 X-5 Y-10 F9000", "G1 X45 Y-10 E1.5 F1200", "G1 Z1.2 F600",
+        "G1 X30 Y-5 F9000", "G1 X40 Y-5 E0.5 F1200", "G1 X39 Y-4 F9000",                 # C, wipe
+        "G1 E-.8 F2100", "G1 X0 Y0 F9000", "G1 E.8 F2100", "G1 X10 Y0 E0.5 F1200",     # A
+        "G1 Z1.8 F600"])
+    field = lambda x, y: np.where(np.abs(y) < 0.5, 0.28, 0.0)
+    prog, a, b, z, ps, params = _layer_two(text, field)
+    A = int(np.nonzero(ps.line_start == 12)[0][0])
+    plan = emit.Plan([("src", a, 12), ("path", A, True), ("src", b - 1, b)])
+    lines, _ = emit.write_layer(prog, a, b, ps, plan, params, emit.PrinterState())
+    assert "G1 X39 Y-4 F9000" in lines
+    # the writer's own travel to A, and no source travel there before it; one retraction
+    assert sum(ln.startswith("G1 X0 Y0") for ln in lines) == 1
+    assert _e_only(lines[lines.index("G1 X39 Y-4 F9000"):]) == [-0.8, 0.8]
+
+
+def _rise_job(bump: bool) -> str:
+    # Layer 2: C, a travel to A's start, A raised from its start (the Z-only move the writer
+    # used to add before it). With `bump`, a raised bead printed earlier lies across the way.
+    rows = ["G90", "M83", "G1 Z0.6 F600", "G1 X-5 Y-10 F9000", "G1 X45 Y-10 E1.5 F1200", "G1 Z1.2 F600"]
+    if bump:
+        rows += ["G1 X20 Y-6 F9000", "G1 X20 Y6 E0.5 F1200"]                                  # raised
+    rows += ["G1 X30 Y-5 F9000", "G1 X40 Y-5 E0.5 F1200",                                    # C
+             "G1 E-.8 F2100", "G1 X0 Y10 F9000", "G1 E.8 F2100", "G1 X10 Y10 E0.5 F1200",  # A
+             "G1 Z1.8 F600"]
+    return "\n".join(rows)
+
+
+def test_the_travel_to_a_raised_start_rises_on_its_way_unless_a_bead_is_in_the_way():
+    from sublayer.core import emit
+    from sublayer.core.interference import check_program
+    field = lambda x, y: np.where((np.abs(y - 10) < 0.5) | (np.abs(x - 20) < 0.5), 0.28, 0.0)
+    for bump in (False, True):
+        prog, a, b, z, ps, params = _layer_two(_rise_job(bump), field)
+        lines, _ = emit.write_layer(prog, a, b, ps, emit.in_place_plan(ps, a, b), params, emit.PrinterState())
+        out = parse(prog.lines[:a] + lines)
+        assert check_program(out, params, 0.02)["drags"] == 0
+        t = next(i for i in range(a, len(out)) if out.lines[i].startswith("G1 X0 Y10"))
+        if not bump:
+            # one straight move up to A's start, no Z-only move before A
+            assert abs(out.xyz[t, 2] - (z + 0.28)) < 1e-6
+            assert not any(re.match(r"^G1 Z[\d.]+$", ln) for ln in out.lines[t:t + 4])
+        else:
+            # lifted over the bead first, then straight down to A's start (never below it)
+            assert out.start_xyz[t, 2] >= z + 0.28 + params.clearance - 1e-6
+            assert abs(out.xyz[t, 2] - (z + 0.28)) < 1e-6
+
+
+def test_an_idle_unretract_and_retract_pair_goes():
+    from sublayer.core.emit import _drop_idle_unretracts
+    lines = ["G1 X1 Y1 E0.5", "G1 E-.8 F2100", "G1 X5 Y5 F9000", "G1 E.8 F2100", "G1 F1200", ";TYPE:x",
+             "G1 E-0.8 F2100", "G1 X9 Y9 F9000", "G1 E0.8 F2100", "G1 X10 Y9 E0.1"]
+    got = _drop_idle_unretracts(lines)
+    assert got == ["G1 X1 Y1 E0.5", "G1 E-.8 F2100", "G1 X5 Y5 F9000", "G1 F1200", ";TYPE:x", "G1 F2100",
+                   "G1 X9 Y9 F9000", "G1 E0.8 F2100", "G1 X10 Y9 E0.1"]
+    # a move in between, or a different length, keeps both
+    for between in (["G1 X6 Y6 F9000"], ["G1 Z2"]):
+        keep = lines[:4] + between + lines[6:]
+        assert _drop_idle_unretracts(keep) == keep
+    odd = lines[:6] + ["G1 E-0.7 F2100"] + lines[7:]
+    assert _drop_idle_unretracts(odd) == odd
+    assert _drop_idle_unretracts(["G11", "M73 P5", "G10", "G1 X1 Y1"]) == ["M73 P5", "G1 X1 Y1"]
