@@ -105,7 +105,10 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
                 need = beads.need(program.start_xyz[tr, :2], program.xyz[tr, :2], pos[sel])
                 travel_need = {int(i): float(v) for i, v in zip(tr, need) if np.isfinite(v)}
 
+    mine: set[int] = set()          # the writer's own lines (the rest are source lines)
+
     def emit(text: str) -> None:
+        mine.add(len(out))
         out.append(text + "\r" if crlf else text)
 
     def src_z(i: int) -> float:
@@ -325,9 +328,39 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
         if st.f is not None:
             emit(f"G1 F{fmt(program.f[b - 1], 1)}")
             st.f = None
+    out = _overlap_z_and_e(out, mine)
     if len(out) and (b <= a or program.rel_e[a:b].all()) and state.e is None:
         out = _drop_idle_unretracts(out)
     return out, st
+
+
+_Z_ONLY = re.compile(r"^G1 Z([-+]?(?:\d+\.?\d*|\.\d+))$")
+_E_BARE = re.compile(r"^G1 (E[-+]?(?:\d+\.?\d*|\.\d+)(?: F(?:\d+\.?\d*|\.\d+))?)$")
+
+
+def _overlap_z_and_e(out: list[str], mine: set[int]) -> list[str]:
+    """A retraction next to a Z move the writer added (the lift of a travel, or the return to
+    the layer's Z before an unretract): one move for both. The Z move is the slow one and the
+    filament's takes no longer, so the pair costs what the Z move alone does."""
+    res: list[str] = []
+    k, n = 0, len(out)
+    while k < n:
+        if k + 1 < n and (k in mine or k + 1 in mine):
+            a, b = out[k].rstrip("\r"), out[k + 1].rstrip("\r")
+            cr = "\r" if out[k].endswith("\r") else ""
+            za, eb = _Z_ONLY.match(a), _E_BARE.match(b)
+            ea, zb = _E_BARE.match(a), _Z_ONLY.match(b)
+            if za and eb:
+                res.append(f"{a} {eb.group(1)}{cr}")
+                k += 2
+                continue
+            if ea and zb:
+                res.append(f"{b} {ea.group(1)}{cr}")
+                k += 2
+                continue
+        res.append(out[k])
+        k += 1
+    return res
 
 
 _E_ONLY = re.compile(r"^G1\s+E\s*([-+]?(?:\d+\.?\d*|\.\d+))(?:\s+F\s*(\d+\.?\d*|\.\d+))?\s*(?:;.*)?$", re.I)
