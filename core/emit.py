@@ -11,7 +11,12 @@ keeps the printer consistent with what the source expects, with the fewest extra
   relies on it.
 - XY: a reordered path ("path", p, True) is reached by the writer's own travel, retracted the
   way the file retracts (core.travel) and lifted over raised beads printed before it; a source
-  extrusion that does not start where the printer is gets such a travel too.
+  extrusion that does not start where the printer is gets such a travel too. A source travel
+  whose end nobody uses (it led to a path printed elsewhere, or another travel follows) is left
+  out, unless it follows an extrusion unretracted (the slicer's wipe); the last travel before
+  an extrusion goes to that extrusion's Z on the way when the straight line clears everything.
+- Retractions: an unretract followed at once by a retraction of the same length is dropped
+  with it (relative E), and a retraction next to a Z move the writer added rides on it.
 """
 from __future__ import annotations
 
