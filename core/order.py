@@ -26,6 +26,7 @@ import math
 import re
 import time
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Callable
 
 import numpy as np
@@ -46,6 +47,7 @@ _OBJECT_MARK = re.compile(r"^\s*(M486\b|EXCLUDE_OBJECT_(START|END)\b|;\s*(printi
                           re.I)
 
 
+@lru_cache(maxsize=1024)
 def reversible(role: str, reverse_perimeters: bool) -> bool:
     r = (role or "").lower()
     if any(k in r for k in _PERIMETER):
@@ -159,6 +161,18 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     lm = interference.local_nearest(qi, si, d, t, np.where(prv_ok, si_all - 1, -1), np.where(nxt_ok, si_all + 1, -1),
                                     in_order=True)
     qi, si, d, t = qi[lm], si[lm], d[lm], t[lm]
+    g = segs[si]
+    zb = xyz[g, 2] + (xyz[g + 1, 2] - xyz[g, 2]) * t
+    # Height difference beyond what the nozzle's surface clears at that distance: positive,
+    # the neighbour is higher than the sample's tip can pass; negative, the sample is higher.
+    raw = zb - qxyz[qi, 2]
+    surf = interference.surface_height(d, params.w, params.tau, params.alpha_deg)
+    dz = np.sign(raw) * np.maximum(0.0, np.abs(raw) - surf)
+    if wanted is not None:
+        # What the caller will not look at goes before the per-pair tests below (most pairs:
+        # a sample's own segment, level neighbours).
+        m = np.abs(dz) > wanted
+        qi, si, d, t, g, dz = qi[m], si[m], d[m], t[m], g[m], dz[m]
     # A neighbour's nearest point at its own end, seen from inside this path, measures this
     # path's slope; the end vertex itself, as a sample, sees this path at its true nearest
     # point, so such pairs are left to it (end against end stays).
@@ -169,14 +183,8 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
         qpos = pos[qi[ke]]
         qv0 = np.floor(qpos).astype(np.int64)
         ok[ke] = (qpos == np.floor(qpos)) & ((qv0 == off[:-1][path_of_v[qv0]]) | (qv0 == off[1:][path_of_v[qv0]] - 1))
-        qi, si, d, t = qi[ok], si[ok], d[ok], t[ok]
-    q, g = pos[qi], segs[si]
-    zb = xyz[g, 2] + (xyz[g + 1, 2] - xyz[g, 2]) * t
-    # Height difference beyond what the nozzle's surface clears at that distance: positive,
-    # the neighbour is higher than the sample's tip can pass; negative, the sample is higher.
-    raw = zb - qxyz[qi, 2]
-    surf = interference.surface_height(d, params.w, params.tau, params.alpha_deg)
-    dz = np.sign(raw) * np.maximum(0.0, np.abs(raw) - surf)
+        qi, si, d, t, g, dz = qi[ok], si[ok], d[ok], t[ok], g[ok], dz[ok]
+    q = pos[qi]
     if ident is None:
         ident = path_of_v
     qv = np.floor(q).astype(np.int64)
@@ -456,25 +464,28 @@ def cut_runs(runs: list, pmap: np.ndarray, off: np.ndarray, cuts: np.ndarray,
 def _spaced(cs: np.ndarray, a: float, b: float, arc: np.ndarray, min_len: float) -> np.ndarray:
     """The cuts cs (sorted, inside (a, b)) kept greedily so that every piece is at least
     min_len long; of a cluster of cuts closer than that, one in its middle stays."""
-    def at(x):
-        x = np.asarray(x, float)
-        k = np.floor(x).astype(np.int64)
-        k1 = np.minimum(k + 1, len(arc) - 1)
-        return arc[k] + (arc[k1] - arc[k]) * (x - k)
-    la, lb = float(at(a)), float(at(b))
-    ls = at(cs)
+    # Plain floats (the same double arithmetic as numpy's, without a call per value).
+    last_v = len(arc) - 1
+
+    def at(x: float) -> float:
+        k = math.floor(x)
+        a0 = float(arc[k])
+        return a0 + (float(arc[min(k + 1, last_v)]) - a0) * (x - k)
+    la, lb = at(float(a)), at(float(b))
+    cl = cs.tolist()
+    ls = [at(x) for x in cl]
     keep: list[float] = []
     last = la
     i = 0
-    while i < len(cs):
+    while i < len(cl):
         # The cluster of cuts within min_len of its first one stands for one cut.
         j = i
-        while j + 1 < len(cs) and ls[j + 1] - ls[i] < min_len:
+        while j + 1 < len(cl) and ls[j + 1] - ls[i] < min_len:
             j += 1
         m = (i + j) // 2
         if ls[m] - last >= min_len and lb - ls[m] >= min_len:
-            keep.append(float(cs[m]))
-            last = float(ls[m])
+            keep.append(cl[m])
+            last = ls[m]
         i = j + 1
     return np.asarray(keep, float)
 
@@ -615,13 +626,14 @@ def constraint_edges(pieces: PathSet, params: Params, band: float, n_touched: in
     return a[win], b[win], conflicts, wmax[win]
 
 
-def break_cycles(n: int, src: np.ndarray, dst: np.ndarray, height: np.ndarray,
+def break_cycles(n: int, src: np.ndarray, dst: np.ndarray, height: np.ndarray | Callable[[], np.ndarray],
                  weight: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int]:
     """Kahn's algorithm; when every remaining subpath waits on another (a cycle), release one:
     the one whose waiting costs least (the smallest deepest plough among its remaining
     incoming edges), the lowest on ties (the paper's lowest-first rule). Its remaining incoming
     edges are dropped. Returns the acyclic edges and the number of releases. Deterministic,
-    O(n log n + m) per release, never loops forever."""
+    O(n log n + m) per release, never loops forever. height may be a function making the
+    heights, called at the first release (most layers have none)."""
     if len(src) == 0:
         return src, dst, 0
     w = np.ones(len(src)) if weight is None else np.asarray(weight, float)
@@ -640,6 +652,8 @@ def break_cycles(n: int, src: np.ndarray, dst: np.ndarray, height: np.ndarray,
             wmax = np.zeros(n)
             np.maximum.at(wmax, dst[live], w[live])
             cand = np.nonzero(~done)[0]
+            if callable(height):
+                height = height()
             j = int(cand[np.lexsort((cand, height[cand], wmax[cand]))[0]])
             alive[live & (dst == j)] = False
             indeg[j] = 0
@@ -1201,7 +1215,8 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         inner = (src_e < nT) & (dst_e < nT)
         src_e, dst_e, wts = src_e[inner], dst_e[inner], wts[inner]
         parent = np.asarray([r[0] for r in runs], np.int64)
-        height = np.array([pieces.xyz[pieces.path(j), 2].mean() for j in range(len(pieces))])
+        def height(pieces=pieces):
+            return np.array([pieces.xyz[pieces.path(j), 2].mean() for j in range(len(pieces))])
         src_e, dst_e, released = break_cycles(len(pieces), src_e, dst_e, height, wts)
         early = _close_early(early, src_e, dst_e)
         sp = Split(parent, pieces.off[:-1], pieces.off[1:] - 1, ())

@@ -746,3 +746,58 @@ def test_the_graph_from_the_splits_stash_is_the_graph_from_scratch(seed, n_paths
             for a, b in zip((got[0], got[1], got[3]), (want[0], want[1], want[3])):
                 assert np.array_equal(a, b)
         _same_pathset(order._head(allp, nT), order._pieces(ps, runs)[0])
+
+
+def _spaced_numpy(cs, a, b, arc, min_len):
+    """order._spaced as it was, with numpy arithmetic per value: the reference."""
+    def at(x):
+        x = np.asarray(x, float)
+        k = np.floor(x).astype(np.int64)
+        k1 = np.minimum(k + 1, len(arc) - 1)
+        return arc[k] + (arc[k1] - arc[k]) * (x - k)
+    la, lb = float(at(a)), float(at(b))
+    ls = at(cs)
+    keep, last, i = [], la, 0
+    while i < len(cs):
+        j = i
+        while j + 1 < len(cs) and ls[j + 1] - ls[i] < min_len:
+            j += 1
+        m = (i + j) // 2
+        if ls[m] - last >= min_len and lb - ls[m] >= min_len:
+            keep.append(float(cs[m]))
+            last = float(ls[m])
+        i = j + 1
+    return np.asarray(keep, float)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.floats(0.01, 3.0), min_size=2, max_size=30), st.lists(st.floats(0, 1), max_size=20),
+       st.floats(0.0, 4.0))
+def test_spaced_cuts_are_the_numpy_ones(seg, fracs, min_len):
+    """_spaced in plain floats keeps the very cuts (bit for bit) the numpy version kept."""
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    a, b = 0.0, float(len(arc) - 1)
+    cs = np.unique(np.clip(np.asarray(fracs) * b, 1e-3, b - 1e-3)) if fracs else np.zeros(0)
+    assert np.array_equal(order._spaced(cs, a, b, arc, min_len), _spaced_numpy(cs, a, b, arc, min_len))
+
+
+@settings(max_examples=60, deadline=None)
+@given(graphs(), st.integers(0, 1000))
+def test_break_cycles_takes_its_heights_lazily(g, seed):
+    """Heights given as a function (called at the first release only) break the same cycles."""
+    _, _, _, _, edges = g
+    n = len(g[0])
+    src = np.array([u for u, _ in edges], np.int64)
+    dst = np.array([v for _, v in edges], np.int64)
+    rng = np.random.default_rng(seed)
+    height = np.round(rng.uniform(0, 1, n), 1)
+    w = np.round(rng.uniform(0, 1, len(src)), 1)
+    calls = []
+
+    def lazy():
+        calls.append(1)
+        return height
+    got = order.break_cycles(n, src, dst, lazy, w)
+    want = order.break_cycles(n, src, dst, height, w)
+    assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1]) and got[2] == want[2]
+    assert len(calls) == (1 if want[2] else 0)
