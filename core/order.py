@@ -271,7 +271,8 @@ def split_paths(ps: PathSet, paths: np.ndarray, params: Params, band: float,
     # where the self-ploughing said.
     # Each pair speaks for both of its ends: the sample's position and the neighbour's nearest
     # point (with the opposite sign), so a flip is seen along either path.
-    bnd = np.unique(np.concatenate([off[:-1][paths].astype(float), np.asarray(cuts, float)]))
+    bnd = np.sort(np.concatenate([off[:-1][paths].astype(float), np.asarray(cuts, float)]))
+    bnd = bnd[np.concatenate([[True], bnd[1:] != bnd[:-1]])]       # np.unique's, without its overhead
     # Neighbours are told apart by original path (`key`), and pieces of one's own original
     # path by piece.
     k_of = key if key is not None else path_of_v
@@ -960,8 +961,8 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
         the available entries would put first."""
         cur = st["cur"]
         d, close = (d_start, close_start) if cur < 0 else row(cur)
-        c = np.where(close, zok, bz)
         if limit == 1:
+            c = np.where(close, zok, bz)
             i = int(c.argmin())
             m = c[i]
             if m < inf:
@@ -975,8 +976,8 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
             return []
         ck = np.where(close[k], 0.0, base_g[k])
         dk = d[k]
-        take = _first_by(ck, dk, k >> 1, limit).tolist()
-        return [(float(ck[p]), float(dk[p]), int(k[p]) >> 1, int(k[p]) & 1) for p in take]
+        take = _first_by(ck, dk, k >> 1, limit)
+        return [(c_, d_, e_ >> 1, e_ & 1) for c_, d_, e_ in zip(ck[take].tolist(), dk[take].tolist(), k[take].tolist())]
 
     def set_zok(e: int, v: float) -> None:
         zok[e] = v
