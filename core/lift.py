@@ -66,8 +66,18 @@ def layer_moves(program: Program, items: list, paths: PathSet) -> tuple:
     head = np.nonzero(item[1:] != item[:-1])[0] + 1
     jump = head[np.linalg.norm(p0[head, :2] - p1[head - 1, :2], axis=1) > 5e-4]
     if len(jump):
-        p0, p1 = np.insert(p0, jump, p1[jump - 1], axis=0), np.insert(p1, jump, p0[jump], axis=0)
-        ext, vtx = np.insert(ext, jump, False), np.insert(vtx, jump, -1)
+        # np.insert's result, made at once: row i moves down by the jumps at or before it.
+        n, m = len(p0), len(jump)
+        at = np.arange(n) + np.searchsorted(jump, np.arange(n), "right")
+        ins = jump + np.arange(m)
+        q0, q1 = np.empty((n + m, 3)), np.empty((n + m, 3))
+        q0[at], q1[at] = p0, p1
+        q0[ins], q1[ins] = p1[jump - 1], p0[jump]
+        e2 = np.zeros(n + m, bool)
+        e2[at] = ext
+        v2 = np.full(n + m, -1, np.int64)
+        v2[at] = vtx
+        p0, p1, ext, vtx = q0, q1, e2, v2
     moved = np.linalg.norm(p1[:, :2] - p0[:, :2], axis=1) > 1e-9
     return p0, p1, ext & moved, ~ext & moved, vtx
 

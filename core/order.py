@@ -1158,7 +1158,6 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
     first_v = ps.xyz[ps.off[:-1], :2]
     last_v = ps.xyz[np.maximum(ps.off[1:] - 1, 0), :2]
     contour = Contour(ps, params.w)
-    theta_first = contour.theta(first_v)
     # A path that ploughs itself only one way round (a zigzag going downhill) is turned round
     # before any splitting: one reversal instead of a cut per line.
     ps, stats["reversed"] = orient(ps, touched, params, band, bool(cfg["reverse_perimeters"]))
@@ -1174,7 +1173,8 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
             items.append(("src", s, t))
             continue
         # Seams of the slicer's own order.
-        nb, _ = seam_count(first_v[pin], last_v[pin], 1 + theta_first[pin] / (2 * math.pi), start_xy, D)
+        # (Only the count is kept: the gap costs do not change it.)
+        nb, _ = seam_count(first_v[pin], last_v[pin], np.zeros(len(pin)), start_xy, D)
         stats["seams_before"] += nb
         # Source lines of the block without its touched paths; the touched ones go after the
         # block's last extrusion, where the source is never retracted.
@@ -1193,7 +1193,8 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         kept = np.ones(ins - s, bool)
         for p in tin.tolist():
             kept[int(ps.line_start[p]) - s:int(ps.line_stop[p]) - s] = False
-        moves = np.nonzero(kept & np.isin(program.kind[s:ins], (MOVE, ARC)))[0]
+        kind = program.kind[s:ins]
+        moves = np.nonzero(kept & ((kind == MOVE) | (kind == ARC)))[0]
         here = program.xyz[s + int(moves[-1]), :2] if len(moves) else start_xy
         # Split only where either order would plough by more than the tolerance (against
         # touched and untouched neighbours); order by anything beyond half of it.
@@ -1267,10 +1268,11 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         stats["early"] = stats.get("early", 0) + len(g_early.order)
         # Seams of the whole block: untouched in order, then the subpaths.
         def seams_of(order):
-            fs = [first_v[un]] + [np.array([(last if r else first)[j] for j, r in order]).reshape(-1, 2)]
-            ls = [last_v[un]] + [np.array([(first if r else last)[j] for j, r in order]).reshape(-1, 2)]
-            cs = [1 + theta_first[un] / (2 * math.pi)] + [np.array([gap_cost[j, int(r)] for j, r in order])]
-            return seam_count(np.vstack(fs), np.vstack(ls), np.concatenate(cs), start_xy, D)[0]
+            jj = np.fromiter((j for j, _ in order), np.int64, len(order))
+            rr = np.fromiter((bool(r) for _, r in order), bool, len(order))[:, None]
+            fs = np.vstack([first_v[un], np.where(rr, last[jj], first[jj])])
+            ls = np.vstack([last_v[un], np.where(rr, first[jj], last[jj])])
+            return seam_count(fs, ls, np.zeros(len(fs)), start_xy, D)[0]
         stats["seams_after"] += seams_of(res.order)
         stats["seams_greedy"] += seams_of(res.greedy_order)
         base = sum(len(x) for x in sub_ps_parts)

@@ -801,3 +801,13 @@ def test_break_cycles_takes_its_heights_lazily(g, seed):
     want = order.break_cycles(n, src, dst, height, w)
     assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1]) and got[2] == want[2]
     assert len(calls) == (1 if want[2] else 0)
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.tuples(_c, _c, _c, _c, st.floats(1, 2)), max_size=30), st.floats(0.5, 20))
+def test_seam_count_does_not_depend_on_the_gap_costs(paths, D):
+    """order_layer keeps only the count of seams (before, greedy, after) and gives no costs."""
+    a = np.asarray(paths, float).reshape(-1, 5)
+    n_cost, _ = order.seam_count(a[:, :2], a[:, 2:4], a[:, 4], np.zeros(2), D)
+    n_zero, _ = order.seam_count(a[:, :2], a[:, 2:4], np.zeros(len(a)), np.zeros(2), D)
+    assert n_cost == n_zero
