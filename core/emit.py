@@ -110,10 +110,11 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
                 need = beads.need(program.start_xyz[tr, :2], program.xyz[tr, :2], pos[sel])
                 travel_need = {int(i): float(v) for i, v in zip(tr, need) if np.isfinite(v)}
 
-    mine: set[int] = set()          # the writer's own lines (the rest are source lines)
+    z_moves: list[int] = []         # the writer's own Z-only moves (a retraction may ride on one)
 
     def emit(text: str) -> None:
-        mine.add(len(out))
+        if text.startswith("G1 Z") and text.count(" ") == 1:
+            z_moves.append(len(out))
         out.append(text + "\r" if crlf else text)
 
     def src_z(i: int) -> float:
@@ -199,8 +200,7 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
         st.e = None
 
     moved_xy = program.moved_xy
-    fold = _fold_targets(program, plan, pset)
-    dead = _dead_travels(program, plan, pset)
+    fold, dead = _source_travels(program, plan, pset)
     for pos, item in enumerate(plan.items):
         if item[0] == "src":
             realign(item[1])
@@ -333,8 +333,10 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
         if st.f is not None:
             emit(f"G1 F{fmt(program.f[b - 1], 1)}")
             st.f = None
-    out = _overlap_z_and_e(out, mine)
-    if len(out) and (b <= a or program.rel_e[a:b].all()) and state.e is None:
+    out = _overlap_z_and_e(out, z_moves)
+    # Only a plan that moved paths leaves an unretract next to a retraction (the slicer never does).
+    moved_any = any(it[0] == "path" and it[2] for it in plan.items)
+    if moved_any and len(out) and (b <= a or program.rel_e[a:b].all()) and state.e is None:
         out = _drop_idle_unretracts(out)
     return out, st
 
@@ -343,29 +345,27 @@ _Z_ONLY = re.compile(r"^G1 Z([-+]?(?:\d+\.?\d*|\.\d+))$")
 _E_BARE = re.compile(r"^G1 (E[-+]?(?:\d+\.?\d*|\.\d+)(?: F(?:\d+\.?\d*|\.\d+))?)$")
 
 
-def _overlap_z_and_e(out: list[str], mine: set[int]) -> list[str]:
+def _overlap_z_and_e(out: list[str], z_moves: list[int]) -> list[str]:
     """A retraction next to a Z move the writer added (the lift of a travel, or the return to
     the layer's Z before an unretract): one move for both. The Z move is the slow one and the
     filament's takes no longer, so the pair costs what the Z move alone does."""
-    res: list[str] = []
-    k, n = 0, len(out)
-    while k < n:
-        if k + 1 < n and (k in mine or k + 1 in mine):
-            a, b = out[k].rstrip("\r"), out[k + 1].rstrip("\r")
-            cr = "\r" if out[k].endswith("\r") else ""
-            za, eb = _Z_ONLY.match(a), _E_BARE.match(b)
-            ea, zb = _E_BARE.match(a), _Z_ONLY.match(b)
-            if za and eb:
-                res.append(f"{a} {eb.group(1)}{cr}")
-                k += 2
-                continue
-            if ea and zb:
-                res.append(f"{b} {ea.group(1)}{cr}")
-                k += 2
-                continue
-        res.append(out[k])
-        k += 1
-    return res
+    merged: dict[int, str] = {}
+    gone: set[int] = set()
+    for k in z_moves:
+        z = _Z_ONLY.match(out[k].rstrip("\r"))
+        if z is None or k in gone:
+            continue
+        for j in (k - 1, k + 1):     # the retraction before the lift, or the unretract after
+            if 0 <= j < len(out) and j not in gone and j not in merged:
+                e = _E_BARE.match(out[j].rstrip("\r"))
+                if e is not None:
+                    cr = "\r" if out[k].endswith("\r") else ""
+                    merged[min(j, k)] = f"{out[k].rstrip(chr(13))} {e.group(1)}{cr}"
+                    gone.add(max(j, k))
+                    break
+    if not merged:
+        return out
+    return [merged.get(k, line) for k, line in enumerate(out) if k not in gone]
 
 
 _E_ONLY = re.compile(r"^G1\s+E\s*([-+]?(?:\d+\.?\d*|\.\d+))(?:\s+F\s*(\d+\.?\d*|\.\d+))?\s*(?:;.*)?$", re.I)
@@ -379,6 +379,8 @@ def _drop_idle_unretracts(out: list[str]) -> list[str]:
     drop: dict[int, str | None] = {}
     n = len(out)
     for i in range(n):
+        if not out[i].startswith(("G1 E", "G1 e", "g1 E", "g1 e", "G11", "g11")):
+            continue
         m = _E_ONLY.match(out[i].rstrip("\r"))
         fw = out[i].rstrip("\r").strip().upper() == "G11"
         if not fw and (m is None or float(m.group(1)) <= 0):
@@ -403,99 +405,99 @@ def _drop_idle_unretracts(out: list[str]) -> list[str]:
     return [drop[k] if k in drop else line for k, line in enumerate(out) if k not in drop or drop[k] is not None]
 
 
-def _fold_targets(program: Program, plan: Plan, pset: PathSet) -> dict[int, float]:
-    """Source travels that are the last XY move before an extrusion, with the Z that extrusion
-    starts at: the source's Z, or the first vertex of the in-place path that follows the span."""
-    out: dict[int, float] = {}
-    kind, moved, has_z, de = program.kind, program.moved_xy, program.has_z, program.de
+def _source_travels(program: Program, plan: Plan, pset: PathSet) -> tuple[dict[int, float], set[int]]:
+    """The source travels of the plan's spans that the writer changes, found in one pass:
+    - fold: the last XY move before an extrusion, with the Z that extrusion starts at (the
+      source's Z, or the first vertex of the path item that follows the span and starts where
+      the travel ends);
+    - dead: travels whose end nobody uses (the next XY move is another travel, or the span ends
+      and the printer goes elsewhere next: a reordered path not starting there, or source lines
+      after a gap) that do not follow an extrusion unretracted (a slicer's wipe or move inward
+      after a perimeter stays)."""
     items = plan.items
-    for k, it in enumerate(items):
-        if it[0] != "src":
-            continue
-        nxt = None
-        nxt_xy = None
-        if k + 1 < len(items) and items[k + 1][0] == "path":
-            sl = pset.path(items[k + 1][1])
+    src = [(k, it[1], it[2]) for k, it in enumerate(items) if it[0] == "src" and it[2] > it[1]]
+    if not src:
+        return {}, set()
+    kind, moved, has_z, de = program.kind, program.moved_xy, program.has_z, program.de
+    idx = np.concatenate([np.arange(s, t) for _, s, t in src])
+    item = np.concatenate([np.full(t - s, n) for n, (_, s, t) in enumerate(src)])
+    kd, mv, hz = kind[idx], moved[idx], has_z[idx]
+    # Motion of the head (E-only and F-only moves are none), in span order.
+    mot = ((kd == MOVE) & (mv | hz)) | (kd == ARC) | ((kd == SETPOS) & hz)
+    m = np.nonzero(mot)[0]
+    if len(m) == 0:
+        return {}, set()
+    li, it_of = idx[m], item[m]
+    trav = (kind[li] == MOVE) & moved[li] & (de[li] <= 1e-9) & ~has_z[li] & ~program.unsafe[li]
+    ext = program.extruding[li]
+    last_in_item = np.ones(len(m), bool)
+    last_in_item[:-1] = it_of[1:] != it_of[:-1]
+    first_in_item = np.ones(len(m), bool)
+    first_in_item[1:] = it_of[1:] != it_of[:-1]
+    nxt_trav = np.zeros(len(m), bool)
+    nxt_trav[:-1] = trav[1:]
+    nxt_ext_flat = np.zeros(len(m), bool)
+    nxt_ext_flat[:-1] = ext[1:] & ~has_z[li[1:]]
+    # E moves (retractions) seen since the motion line before.
+    lo, hi = int(idx[0]), int(idx[-1]) + 1
+    e_cum = np.concatenate([[0], np.cumsum((kind[lo:hi] == MOVE) & program.has_e[lo:hi])])
+
+    def e_before(i):                # E moves on the lines before line i (within the spans)
+        return e_cum[np.asarray(i) - lo]
+    fold: dict[int, float] = {}
+    dead: set[int] = set()
+    cand = np.nonzero(trav)[0]
+    if len(cand) == 0:
+        return fold, dead
+    # What follows each span, and what comes before it.
+    after: list = []
+    head_ext: list = []
+    for k, s, t in src:
+        nx = items[k + 1] if k + 1 < len(items) else None
+        nxt_path = None
+        elsewhere = None                # None: the span's end is used; True, or the XY it is not
+        if nx is not None and nx[0] == "path":
+            sl = pset.path(nx[1])
             if sl.stop > sl.start:
-                nxt, nxt_xy = float(pset.xyz[sl.start, 2]), pset.xyz[sl.start, :2]
-        for i in range(it[2] - 1, it[1] - 1, -1):
-            ki = kind[i]
-            if ki == MOVE:
-                if moved[i]:
-                    if de[i] > 1e-9:
-                        nxt = None if has_z[i] else float(program.start_xyz[i, 2])
-                        nxt_xy = None
-                    else:
-                        # (the next path must start where this travel ends: else the writer
-                        # travels there itself)
-                        if nxt is not None and not has_z[i] and (
-                                nxt_xy is None or np.abs(program.xyz[i, :2] - nxt_xy).max() < 5e-4):
-                            out[i] = nxt
-                        nxt = None
-                elif has_z[i]:
-                    nxt = None          # a Z move: the source sets the Z itself
-            elif ki == ARC or (ki == SETPOS and program.has_z[i]):
-                nxt = None
-    return out
-
-
-def _is_travel(program: Program, i: int) -> bool:
-    return bool(program.kind[i] == MOVE and program.moved_xy[i] and program.de[i] <= 1e-9
-                and not program.has_z[i] and not program.unsafe[i])
-
-
-def _dead_travels(program: Program, plan: Plan, pset: PathSet) -> set[int]:
-    """Source travels whose end nobody uses: the next XY move is another travel, or the paths
-    they led to print elsewhere (the ordering moved them), and they do not follow an extrusion
-    (a slicer's wipe or move inward after a perimeter stays)."""
-    kind, moved, has_z, de = program.kind, program.moved_xy, program.has_z, program.de
-    items = plan.items
-    out: set[int] = set()
-
-    def motion(i: int) -> bool:
-        # E-only and F-only moves are no motion of the head
-        return bool((kind[i] == MOVE and (moved[i] or has_z[i])) or kind[i] == ARC
-                    or (kind[i] == SETPOS and has_z[i]))
-
-    for k, it in enumerate(items):
-        if it[0] != "src":
+                nxt_path = (float(pset.xyz[sl.start, 2]), pset.xyz[sl.start, :2])
+                if nx[2]:
+                    elsewhere = pset.xyz[sl.start, :2]
+        elif nx is not None and nx[0] == "src" and nx[1] > t:
+            elsewhere = True
+        after.append((nxt_path, elsewhere))
+        pv = items[k - 1] if k > 0 else None
+        head_ext.append(pv is not None and (
+            (pv[0] == "path" and not pv[2] and int(pset.line_stop[pv[1]]) == s)
+            or (pv[0] == "src" and pv[2] == s and bool(program.extruding[s - 1]))))
+    # Inside a span: vectorised. Whether a travel follows an extrusion, unretracted since.
+    prev_ext = np.zeros(len(m), bool)
+    prev_ext[1:] = ext[:-1] & (e_before(li[1:]) == e_before(li[:-1] + 1))
+    inner = cand[~last_in_item[cand]]
+    f_sel = inner[nxt_ext_flat[inner]]
+    fold.update(zip(li[f_sel].tolist(), program.start_xyz[li[f_sel + 1], 2].tolist()))
+    d_sel = inner[nxt_trav[inner] & ~first_in_item[inner] & ~prev_ext[inner]]
+    dead.update(li[d_sel].tolist())
+    # The first motion of a span, and its last: what is before and after the span decides.
+    for n in cand[first_in_item[cand] | last_in_item[cand]].tolist():
+        i = int(li[n])
+        nxt_path, elsewhere = after[int(it_of[n])]
+        if last_in_item[n]:
+            if nxt_path is not None and np.abs(program.xyz[i, :2] - nxt_path[1]).max() < 5e-4:
+                fold[i] = nxt_path[0]
+            is_dead = elsewhere is True or (elsewhere is not None and
+                                            np.abs(program.xyz[i, :2] - elsewhere).max() >= 5e-4)
+        else:
+            is_dead = bool(nxt_trav[n])
+        if not is_dead:
             continue
-        s, t = it[1], it[2]
-        # What comes after the span: a move elsewhere (a reordered path not starting here, or
-        # source lines after a gap) leaves this span's last position unused.
-        after_elsewhere = None          # None: the span's end is used, else the XY it is not
-        if k + 1 < len(items):
-            nx = items[k + 1]
-            if nx[0] == "src" and nx[1] > t:
-                after_elsewhere = True
-            elif nx[0] == "path" and nx[2]:
-                sl = pset.path(nx[1])
-                if sl.stop > sl.start:
-                    after_elsewhere = pset.xyz[sl.start, :2]
-        prev_k = items[k - 1] if k > 0 else None
-        # Whether the head's position before the span is that of an extrusion just printed.
-        head_after_extrusion = prev_k is not None and (
-            (prev_k[0] == "path" and not prev_k[2] and int(pset.line_stop[prev_k[1]]) == s)
-            or (prev_k[0] == "src" and prev_k[2] == s and program.extruding[s - 1]))
-        mv = [i for i in range(s, t) if motion(i)]
-        for n, i in enumerate(mv):
-            if not _is_travel(program, i) or program.kind[i] != MOVE:
-                continue
-            if n + 1 < len(mv):
-                if not _is_travel(program, mv[n + 1]):
-                    continue
-            elif after_elsewhere is None or (after_elsewhere is not True and
-                                             np.abs(program.xyz[i, :2] - after_elsewhere).max() < 5e-4):
-                continue
-            if n > 0:
-                # right after an extrusion and not retracted since: a wipe or a move inward
-                before_extr = bool(program.extruding[mv[n - 1]]) and not (
-                    program.has_e[mv[n - 1] + 1:i] & (kind[mv[n - 1] + 1:i] == MOVE)).any()
-            else:
-                before_extr = head_after_extrusion and not (program.has_e[s:i] & (kind[s:i] == MOVE)).any()
-            if not before_extr:
-                out.add(i)
-    return out
+        if first_in_item[n]:
+            s = src[int(it_of[n])][1]
+            after_extrusion = head_ext[int(it_of[n])] and e_before(i) == e_before(s)
+        else:
+            after_extrusion = bool(prev_ext[n])
+        if not after_extrusion:
+            dead.add(i)
+    return fold, dead
 
 
 def _with_z(line: str, z: float) -> str:

@@ -231,13 +231,13 @@ def test_an_idle_unretract_and_retract_pair_goes():
 def test_a_retraction_rides_on_the_writers_z_move():
     from sublayer.core.emit import _overlap_z_and_e
     lines = ["G1 E-.8 F2100", "G1 Z1.7", "G1 X5 Y5 F9000", "G1 Z1.2", "G1 E.8 F2100", "G1 X6 Y5 E.1"]
-    assert _overlap_z_and_e(lines, {1, 3}) == ["G1 Z1.7 E-.8 F2100", "G1 X5 Y5 F9000", "G1 Z1.2 E.8 F2100",
+    assert _overlap_z_and_e(lines, [1, 3]) == ["G1 Z1.7 E-.8 F2100", "G1 X5 Y5 F9000", "G1 Z1.2 E.8 F2100",
                                                "G1 X6 Y5 E.1"]
     # the slicer's own lines, a Z move with its own feed, or a comment: left as they are
-    assert _overlap_z_and_e(lines, set()) == lines
+    assert _overlap_z_and_e(lines, []) == lines
     for other in (["G1 E-.8 F2100", "G1 Z1.7 F600"], ["G1 E-.8 F2100 ; retract", "G1 Z1.7"]):
-        assert _overlap_z_and_e(other, {0, 1}) == other
+        assert _overlap_z_and_e(other, [0, 1]) == other
     # replayed, the pair ends where the two moves did
     a = parse("\n".join(["M83"] + lines), start=State(x=0.0, y=0.0, z=1.2, e=0.0, rel_e=True))
-    b = parse("\n".join(["M83"] + _overlap_z_and_e(lines, {1, 3})), start=State(x=0.0, y=0.0, z=1.2, e=0.0, rel_e=True))
+    b = parse("\n".join(["M83"] + _overlap_z_and_e(lines, [1, 3])), start=State(x=0.0, y=0.0, z=1.2, e=0.0, rel_e=True))
     assert np.allclose(a.xyz[-1], b.xyz[-1]) and abs(a.de.sum() - b.de.sum()) < 1e-9
