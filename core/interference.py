@@ -171,6 +171,11 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
         q, row_of, tq = _samples(p0[rows], p1[rows], step)
         res[f"{name}_samples"] = int(len(q))
         line_of = rows[row_of]
+        if name == "ext":
+            # Each sample's own segment as a bead, and where along its strand the sample is:
+            # once per sample, not once per pair.
+            qseg_of = np.searchsorted(ei, line_of)
+            arc_of = s0[qseg_of] + seg_len[qseg_of] * tq
         def _batches():
             """(c0, c1, query, bead, distance, t) of the pairs of queries q[c0:c1]: chunk by
             chunk, each against the earlier beads its tips could be under; or, with one grid
@@ -237,8 +242,8 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
             keep &= local_nearest(qi, si, d, ts, prev_seg, next_seg, in_order=True)
             if name == "ext":
                 # The strand being laid and what it just laid are one bead, not an earlier one.
-                qseg = np.searchsorted(ei, cl[qi])
-                arc_q = s0[qseg] + seg_len[qseg] * tq[c0 + qi]
+                qseg = qseg_of[c0 + qi]
+                arc_q = arc_of[c0 + qi]
                 arc_b = s0[si] + seg_len[si] * ts
                 keep &= ~((path[si] == path[qseg]) & (arc_q - arc_b < own_window))
             qi, si, d, ts = qi[keep], si[keep], d[keep], ts[keep]
@@ -281,7 +286,10 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
                 # Where on its move each violating sample is (0: the move's start, 1: its end).
                 res.setdefault(f"{key}_t", []).extend(tq[c0 + qi[badp]].tolist())
             worst = np.full(len(cq), -np.inf)
-            np.maximum.at(worst, qi, depth)
+            if len(qi):
+                # The pairs come sorted by query: the deepest of each run.
+                head = np.concatenate([[0], np.nonzero(qi[1:] != qi[:-1])[0] + 1])
+                worst[qi[head]] = np.maximum.reduceat(depth, head)
             res[key] += int((worst > tol).sum())
             if len(depth):
                 res[f"{key[:-1]}_max"] = max(res[f"{key[:-1]}_max"], float(depth.max()))

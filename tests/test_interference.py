@@ -176,3 +176,27 @@ def test_local_nearest_is_the_same_for_sorted_and_shuffled_pairs(verts, pts, r, 
     if len(qi):
         slow[perm] = local_nearest(qi[perm], si[perm], d[perm], t[perm], prev_seg, next_seg)
     assert np.array_equal(fast, slow)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 10_000), st.integers(2, 40), st.booleans())
+def test_each_ploughing_sample_is_counted_once(seed, n, batch):
+    """The count of ploughs is the number of samples with at least one violating pair (the
+    deepest pair of each sample's run), as the detail lists them, chunked or in one batch."""
+    import numpy as np
+    from sublayer.core.interference import check_moves
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform(0, 4, (n + 1, 2))
+    z = 1.0 + rng.uniform(0, 0.4, n + 1)
+    p0 = np.column_stack([pts[:-1], z[:-1]])
+    p1 = np.column_stack([pts[1:], z[1:]])
+    ext = rng.random(n) < 0.8
+    trav = ~ext
+    for chunk in (3, 256):
+        r = check_moves(p0, p1, ext, trav, P.w, P.tau, P.alpha_deg, 0.02, chunk=chunk, detail=True,
+                        rise=0.5 if batch else None)
+        for key in ("ploughs", "drags"):
+            pairs, ts = r.get(f"{key}_pairs", []), r.get(f"{key}_t", [])
+            assert r[key] == len({(q, t) for (q, _, _), t in zip(pairs, ts)})
+            if pairs:
+                assert r[f"{key[:-1]}_max"] >= max(dp for _, _, dp in pairs)
