@@ -241,3 +241,90 @@ def test_a_retraction_rides_on_the_writers_z_move():
     a = parse("\n".join(["M83"] + lines), start=State(x=0.0, y=0.0, z=1.2, e=0.0, rel_e=True))
     b = parse("\n".join(["M83"] + _overlap_z_and_e(lines, [1, 3])), start=State(x=0.0, y=0.0, z=1.2, e=0.0, rel_e=True))
     assert np.allclose(a.xyz[-1], b.xyz[-1]) and abs(a.de.sum() - b.de.sum()) < 1e-9
+
+
+# ---- any plan, any heights: the writer's output prints what the source does ---------------
+
+def _on_source(out_prog, src_prog, a: int) -> tuple[float, float]:
+    """Extruded XY length of the output's layer that lies on the source's extrusions, and
+    its whole extruded XY length."""
+    s = np.nonzero(src_prog.extruding[a:])[0] + a
+    p0, p1 = src_prog.start_xyz[s, :2], src_prog.xyz[s, :2]
+    o = np.nonzero(out_prog.extruding[a:])[0] + a
+    q0, q1 = out_prog.start_xyz[o, :2], out_prog.xyz[o, :2]
+    on = 0.0
+    for x0, x1 in zip(q0, q1):
+        d = p1 - p0
+        L2 = np.maximum((d ** 2).sum(axis=1), 1e-12)
+        ok = np.zeros(len(s), bool)
+        for q in (x0, x1):
+            t = np.clip(((q - p0) * d).sum(axis=1) / L2, 0, 1)
+            ok_q = np.linalg.norm(p0 + t[:, None] * d - q, axis=1) < 2e-3
+            ok = ok_q if q is x0 else ok & ok_q
+        if ok.any():
+            on += float(np.linalg.norm(x1 - x0))
+    return on, float(np.linalg.norm(q1 - q0, axis=1).sum())
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2 ** 31 - 1), n=st.integers(2, 6), rel=st.booleans(),
+       moved_share=st.floats(0.0, 1.0))
+def test_any_plan_prints_the_sources_extrusions_and_ends_where_the_source_does(seed, n, rel, moved_share):
+    from sublayer.core import antialias, emit, layers
+    from sublayer.core.antialias import Params
+    from sublayer.core.interference import check_program
+    from gcode_gen import layer_program
+    rng = np.random.default_rng(seed)
+    paths = [np.cumsum(rng.uniform(-6, 6, (int(rng.integers(2, 5)), 2)), axis=0) + rng.uniform(5, 25, 2)
+             for _ in range(n)]
+    text = layer_program([[np.array([[0.0, 0.0], [30.0, 0.0]])], paths, [np.array([[0.0, 40.0], [5.0, 40.0]])]],
+                         [0.6, 1.2, 1.8], relative_e=rel)
+    prog = parse(text)
+    lay = layers.split(prog)
+    a, b, z, h = int(lay.start[1]), int(lay.stop[1]), float(lay.z[1]), float(lay.h[1])
+    kx, ky, amp = rng.uniform(0.1, 0.6), rng.uniform(0.1, 0.6), rng.uniform(0.0, 0.28)
+    field = lambda x, y: np.clip(amp * np.sin(kx * x) * np.cos(ky * y) * 2, -0.28, 0.28)
+    params = Params()
+    ps = antialias.displace(prog, a, b, z, h, FieldCaster(field), params)
+    # A plan like the ordering's: some touched paths move after the layer's last extrusion
+    # (in a random order), the others stay in place.
+    touched = np.nonzero(ps.touched)[0]
+    moved = [int(p) for p in touched if rng.random() < moved_share]
+    rng.shuffle(moved)
+    ext = np.nonzero(prog.extruding[a:b])[0]
+    ins = a + int(ext[-1]) + 1
+    items, cur = [], a
+    for p in range(len(ps)):
+        ls, lt = int(ps.line_start[p]), int(ps.line_stop[p])
+        if not ps.touched[p]:
+            continue
+        if ls > cur:
+            items.append(("src", cur, ls))
+        if p not in moved:
+            items.append(("path", p, False))
+        cur = lt
+    if ins > cur:
+        items.append(("src", cur, ins))
+    items += [("path", p, True) for p in moved]
+    if b > max(ins, cur):
+        items.append(("src", max(ins, cur), b))
+    lines, st_after = emit.write_layer(prog, a, b, ps, emit.Plan(items), params, emit.PrinterState())
+    out = parse(prog.lines[:a] + lines + prog.lines[b:])
+    # Nothing dragged or ploughed beyond what the plan itself orders (the checker's counts
+    # for travels: drags).
+    assert check_program(out, params, 0.02)["drags"] == 0
+    # Every extrusion lies on the source's, and all of it is printed.
+    on, total = _on_source(out, prog, a)
+    src_len = float(np.linalg.norm(prog.xyz[prog.extruding, :2] - prog.start_xyz[prog.extruding, :2], axis=1)[
+        np.nonzero(prog.extruding)[0] >= a].sum())
+    assert abs(on - total) < 1e-3 and abs(total - src_len) < 1e-3
+    # Retractions balance as in the source, and the job ends where the source's does.
+    n_out = len(prog.lines[:a]) + len(lines)
+    de_src = prog.de[a:b][~prog.extruding[a:b]].sum()
+    de_out = out.de[a:n_out][~out.extruding[a:n_out]].sum()
+    assert abs(de_src - de_out) < 1e-6
+    assert np.allclose(out.xyz[-1], prog.xyz[-1], atol=1e-6)
+    # In absolute E the writer puts the printer back on the file's count; in relative E the
+    # count differs by what the anti-aliasing changed in the extrusions, nothing else.
+    extra = out.de[out.extruding].sum() - prog.de[prog.extruding].sum()
+    assert abs(out.e_file[-1] - prog.e_file[-1] - (extra if rel else 0.0)) < 1e-4
