@@ -749,25 +749,26 @@ def test_the_graph_from_the_splits_stash_is_the_graph_from_scratch(seed, n_paths
 
 
 def _spaced_numpy(cs, a, b, arc, min_len):
-    """order._spaced as it was, with numpy arithmetic per value: the reference."""
+    """order._spaced as it was, with numpy arithmetic per value (the reference): clusters of
+    cuts within min_len of their first, the middle one of each kept if both sides stay long."""
     def at(x):
         x = np.asarray(x, float)
         k = np.floor(x).astype(np.int64)
-        k1 = np.minimum(k + 1, len(arc) - 1)
-        return arc[k] + (arc[k1] - arc[k]) * (x - k)
-    la, lb = float(at(a)), float(at(b))
+        return arc[k] + (arc[np.minimum(k + 1, len(arc) - 1)] - arc[k]) * (x - k)
     ls = at(cs)
-    keep, last, i = [], la, 0
-    while i < len(cs):
-        j = i
-        while j + 1 < len(cs) and ls[j + 1] - ls[i] < min_len:
-            j += 1
-        m = (i + j) // 2
-        if ls[m] - last >= min_len and lb - ls[m] >= min_len:
-            keep.append(float(cs[m]))
+    clusters: list = []
+    for i in range(len(cs)):
+        if clusters and ls[i] - ls[clusters[-1][0]] < min_len:
+            clusters[-1].append(i)
+        else:
+            clusters.append([i])
+    out, last, end = [], float(at(a)), float(at(b))
+    for members in clusters:
+        m = members[(len(members) - 1) // 2]
+        if ls[m] - last >= min_len and end - ls[m] >= min_len:
+            out.append(float(cs[m]))
             last = float(ls[m])
-        i = j + 1
-    return np.asarray(keep, float)
+    return np.asarray(out, float)
 
 
 @settings(max_examples=100, deadline=None)
