@@ -57,6 +57,12 @@ class Plan:
     paths: PathSet | None = None
 
 
+def layer_marker(z: float, h: float, crlf: bool = False) -> list[str]:
+    """The comments PrusaSlicer puts at a layer change (what viewers and `evaluate` read)."""
+    lines = [";LAYER_CHANGE", f";Z:{fmt(z, 3)}"] + ([f";HEIGHT:{fmt(h, 3)}"] if np.isfinite(h) and h > 0 else [])
+    return [ln + "\r" for ln in lines] if crlf else lines
+
+
 def in_place_plan(ps: PathSet, a: int, b: int) -> Plan:
     """Every touched path replaces its own source lines, where the slicer put it."""
     items: list = []

@@ -155,10 +155,20 @@ def process_program(program: Program, engine: Engine | None, reorder: bool = Tru
     per_layer = []
     e_change = 0.0
     learner = RetractionLearner()
+    # A file without the slicer's layer markers (Slic3r, or comments stripped) gets them: an
+    # anti-aliased layer's extrusions are at many Z, and viewers and `evaluate` would count
+    # each as a layer. Comments only: the printer never sees them.
+    marks = len(program.layer_marks) == 0 and len(lay) > 1
+    first_ext = int(np.argmax(program.extruding)) if program.extruding.any() else 0
     for k in range(len(lay)):
         a, b = int(lay.start[k]), int(lay.stop[k])
         learner.feed(program.lines[a:b])
         program.hints["retraction"] = learner.value() if k > 0 else None
+        if marks:
+            at = first_ext if k == 0 else a
+            out.extend(program.lines[a:at])
+            out.extend(emit.layer_marker(float(lay.z[k]), float(lay.h[k]), program.crlf))
+            a = at
         if k == 0 or not np.isfinite(lay.h[k]) or program.unsafe[a:b].any():
             out.extend(program.lines[a:b])
             below = None

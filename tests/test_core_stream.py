@@ -19,6 +19,12 @@ CASES = [("wedge10_h0.6_prusa_rel.gcode", "wedge10.stl"), ("wedge10_h0.6_prusa_a
          ("dome_adaptive_slic3r_abs.gcode", "dome.stl"), ("roof_h0.6_prusa_rel.gcode", "roof.stl")]
 
 
+def commands(text: str) -> list[str]:
+    """The offline file's lines but the layer markers it adds to a file without them (the host
+    strips comments, so those are the only ones; the printer never sees a comment)."""
+    return [l for l in text.split("\n") if l and not l.startswith(";")]
+
+
 def stream_through(engine: stream.StreamEngine, lines: list[str]) -> list[str]:
     out: list[str] = []
     for line in lines:
@@ -42,7 +48,7 @@ def test_stream_equals_offline(tmp_path, gfile, mfile):
     assert stats["vertices_displaced"] > 0
     mesh, _ = mesh_mod.load_mesh(M / mfile)
     live = stream_through(stream.make_engine(mesh, "none", cfg), [l for l in text.split("\n") if l])
-    assert live == [l for l in offline.read_text().split("\n") if l]
+    assert live == commands(offline.read_text())
 
 
 def test_auto_registration_finds_a_shifted_mesh(tmp_path):
@@ -121,7 +127,7 @@ def test_stream_equals_offline_with_arcs(tmp_path):
     offline = tmp_path / "out.gcode"
     stats = pipeline.process_file(str(src), str(M / "wedge10.stl"), str(offline), config=cfg, transform="none")
     assert stats["ploughs"] == 0
-    out = [l for l in offline.read_text().split("\n") if l]
+    out = commands(offline.read_text())
     # Some arcs moved (now G1 segments), the ones out of reach are still arcs.
     arcs_in = sum(l.startswith(("G2 ", "G3 ")) for l in text.split("\n"))
     assert 0 < sum(l.startswith(("G2 ", "G3 ")) for l in out) < arcs_in

@@ -111,3 +111,22 @@ def test_cli_bad_input_is_one_line(tmp_path, capsys):
     rc = main(["evaluate", "--mesh", WEDGE, FILES[0], "--set", "evaluate.grid=0"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "evaluate.grid" in err[0]
+
+
+@pytest.mark.parametrize("name,mesh,marks", [("wedge10_h0.6_slic3r_abs", WEDGE, 0),
+                                             ("dome_adaptive_slic3r_abs", "fixtures/meshes/dome.stl", 0),
+                                             ("wedge10_h0.6_prusa_rel", WEDGE, 9)])
+def test_an_anti_aliased_file_evaluated_alone_has_the_slicers_layers(tmp_path, name, mesh, marks):
+    # Slic3r writes no layer markers: the anti-aliased file gets PrusaSlicer's, one per layer
+    # (its extrusions are at many Z, which counted as layers before); a file with markers
+    # keeps its own and gets none added.
+    from sublayer.core.pipeline import process_file
+    src = FIX + name + ".gcode"
+    out = str(tmp_path / "aa.gcode")
+    process_file(src, mesh, out)
+    flat = evaluate_files(mesh, [src], None, _cfg(500))["files"][0]["layers"]
+    alone = evaluate_files(mesh, [out], None, _cfg(500))["files"][0]["layers"]
+    assert alone == flat
+    text = open(out).read()
+    assert open(src).read().count(";LAYER_CHANGE") == marks
+    assert text.count(";LAYER_CHANGE") == (marks or flat)
