@@ -151,7 +151,22 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
         grid = SegmentGrid(xyz[segs, :2], xyz[segs + 1, :2], e)
     if stash is not None:
         stash["grid"] = grid
-    qi, si, d, t = grid.closest(qxyz[:, :2], skip=skip, only=only)
+    if wanted is not None:
+        # A sample whose height differs from every segment its cell holds by no more than
+        # `wanted` has no pair the caller looks at (|dz| <= |raw|): it is not paired at all
+        # (a sample's pairs never depend on another sample's).
+        za, zb = xyz[segs, 2], xyz[segs + 1, 2]
+        live = np.nonzero(grid.reach_heights(qxyz[:, :2], qxyz[:, 2], za, zb) > wanted - 1e-9)[0]
+        sk = None if skip is None else (skip[0][live], skip[1])
+        on = None if only is None else (only[0][live], only[1])
+        # The same per pair: a segment within `wanted` of the sample everywhere has no pair
+        # the caller looks at, and the pairs its distance could decide in local_nearest (its
+        # neighbours' at their shared vertex) are within `wanted` too.
+        qi, si, d, t = grid.closest(qxyz[live, :2], skip=sk, only=on,
+                                    level=(qxyz[live, 2], np.minimum(za, zb), np.maximum(za, zb), wanted - 1e-9))
+        qi = live[qi]
+    else:
+        qi, si, d, t = grid.closest(qxyz[:, :2], skip=skip, only=only)
     # segs is sorted: a segment's successor along its path, if chosen, is the next one.
     follows = segs[1:] == segs[:-1] + 1
     nxt_ok = np.concatenate([follows, [False]])

@@ -149,6 +149,28 @@ class SegmentGrid:
         self.seg = seg[o]
         self.starts = np.concatenate([[0], np.cumsum(np.bincount(k, minlength=nx * ny))])
 
+    def reach_heights(self, q: np.ndarray, zq: np.ndarray, za: np.ndarray, zb: np.ndarray) -> np.ndarray:
+        """For each query at height zq, the largest |z - zq| over the heights z of every
+        segment registered in its cell (each segment's heights between za[i] and zb[i]): a
+        bound on the height difference to any segment the query can be paired with (-inf
+        where it has none)."""
+        q = np.asarray(q, float).reshape(-1, 2)
+        out = np.full(len(q), -np.inf)
+        if len(self.seg) == 0 or len(q) == 0:
+            return out
+        n_cells = len(self.starts) - 1
+        lo_c, hi_c = np.full(n_cells, np.inf), np.full(n_cells, -np.inf)
+        filled = np.nonzero(self.starts[1:] > self.starts[:-1])[0]
+        at = self.starts[:-1][filled]
+        lo_c[filled] = np.minimum.reduceat(np.minimum(za, zb)[self.seg], at)
+        hi_c[filled] = np.maximum.reduceat(np.maximum(za, zb)[self.seg], at)
+        ij = np.floor((q - self.origin) / self.cell).astype(np.int64)
+        ok = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < self.shape[0]) & (ij[:, 1] < self.shape[1])
+        key = ij[ok, 0] * self.shape[1] + ij[ok, 1]
+        zo = np.asarray(zq, float)[ok]
+        out[ok] = np.maximum(hi_c[key] - zo, zo - lo_c[key])
+        return out
+
     def candidates(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(query index, segment index) of every segment registered in each query's cell:
         a superset of the pairs within the radius, each once, sorted by query then segment."""
@@ -167,14 +189,17 @@ class SegmentGrid:
 
     def closest(self, q: np.ndarray, radius: float | None = None,
                 skip: tuple[np.ndarray, np.ndarray] | None = None, segs: np.ndarray | None = None,
-                only: tuple[np.ndarray, np.ndarray] | None = None
+                only: tuple[np.ndarray, np.ndarray] | None = None,
+                level: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Every (query, segment) pair whose XY distance is <= radius (<= the grid's): query
         index, segment index, distance and the parameter t in [0, 1] of the segment's closest
         point, sorted by query then segment. skip = (key per query, key per segment): pairs
         whose two keys are equal are not wanted (left out before any distance is taken); segs
         (a mask over the segments) limits the pairs to those segments; only = (key per query,
-        key per segment) keeps the pairs whose keys are equal."""
+        key per segment) keeps the pairs whose keys are equal; level = (height per query, lowest
+        and highest height per segment, h): pairs whose segment's heights all lie within h of the
+        query's are left out (they are not wanted: see order.interference_pairs)."""
         r = self.radius if radius is None else float(radius)
         q = np.asarray(q, float).reshape(-1, 2)
         qi, si = self.candidates(q)
@@ -186,6 +211,10 @@ class SegmentGrid:
             qi, si = qi[want], si[want]
         if only is not None and len(qi):
             want = np.asarray(only[0])[qi] == np.asarray(only[1])[si]
+            qi, si = qi[want], si[want]
+        if level is not None and len(qi):
+            zq = np.asarray(level[0])[qi]
+            want = np.maximum(np.asarray(level[2])[si] - zq, zq - np.asarray(level[1])[si]) > level[3]
             qi, si = qi[want], si[want]
         if len(qi) == 0:
             return qi, si, np.zeros(0), np.zeros(0)

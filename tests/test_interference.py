@@ -200,3 +200,29 @@ def test_each_ploughing_sample_is_counted_once(seed, n, batch):
             assert r[key] == len({(q, t) for (q, _, _), t in zip(pairs, ts)})
             if pairs:
                 assert r[f"{key[:-1]}_max"] >= max(dp for _, _, dp in pairs)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(_coord, _coord, _coord, _coord, st.floats(0, 1), st.floats(0, 1)), min_size=1, max_size=30),
+       st.lists(st.tuples(_coord, _coord, st.floats(0, 1)), min_size=1, max_size=40),
+       st.floats(0.05, 6.0), st.sampled_from([None, 0.1, 0.7, 3.0]), st.floats(0.0, 0.6))
+def test_grid_height_bound_covers_every_pair_and_the_level_filter_drops_only_level_ones(segs, pts, r, cell, h):
+    """reach_heights bounds |z - zq| over every segment a query can be paired with (its heights
+    between its two ends), and `level` leaves out exactly the pairs whose segment lies within h
+    of the query's height everywhere, nothing else (the rest as without it)."""
+    import numpy as np
+    s = np.asarray(segs, float)
+    a, b, za, zb = s[:, :2], s[:, 2:4], s[:, 4], s[:, 5]
+    qq = np.asarray(pts, float)
+    q, zq = qq[:, :2], qq[:, 2]
+    g = SegmentGrid(a, b, r, cell=cell)
+    bound = g.reach_heights(q, zq, za, zb)
+    qi, si, d, t = g.closest(q)
+    if len(qi):
+        worst = np.maximum(np.abs(za[si] - zq[qi]), np.abs(zb[si] - zq[qi]))
+        assert (bound[qi] >= worst - 1e-12).all()
+    lo, hi = np.minimum(za, zb), np.maximum(za, zb)
+    q2, s2, d2, t2 = g.closest(q, level=(zq, lo, hi, h))
+    level = np.maximum(hi[si] - zq[qi], zq[qi] - lo[si]) <= h
+    assert np.array_equal(q2, qi[~level]) and np.array_equal(s2, si[~level])
+    assert np.array_equal(d2, d[~level]) and np.array_equal(t2, t[~level])
