@@ -125,7 +125,8 @@ def _samples(a: np.ndarray, b: np.ndarray, step: float) -> tuple[np.ndarray, np.
 def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarray, w: float,
                 tau: float, alpha_deg: float, tol: float, chunk: int = 256, lookback: int = 20000, detail: bool = False,
                 drags: bool = True, linear: list | None = None, query: np.ndarray | None = None,
-                rise: float | None = None, batch: bool = True) -> dict:
+                rise: float | None = None, batch: bool = True, fixed: np.ndarray | None = None,
+                floor: float = 0.0) -> dict:
     """Ploughs and drags of moves p0[i] -> p1[i] ((n,3), rows in print order).
 
     Queries are processed in chunks of consecutive samples; each chunk is compared with the
@@ -141,6 +142,13 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
     are paired in one batch where that gives the chunked pairs (batch=False: chunk by chunk).
     With detail=True the result also lists every violation as (query row, bead row, depth), and
     in `ploughs_t`/`drags_t` where on its move each one's sample is.
+    fixed (mask over rows, with `rise`: rows whose heights will never change, the lift's source
+    lines): an extrusion pair whose bead is fixed, along a strand of fixed beads, and at most
+    `floor` above the lowest point of the query's move is left out of the pairs (and of
+    `linear`): its depth can never exceed floor, as the bead stays and tips only rise. A fixed
+    neighbour's pair at their shared end, no longer behind it in local_nearest, may come in
+    instead: it is no higher, so it never exceeds floor either. The counts are then those of
+    the pairs left.
     """
     step = w / 2.0
     res = {"ext_samples": 0, "travel_samples": 0, "ploughs": 0, "drags": 0, "plough_max": 0.0,
@@ -163,12 +171,24 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
     qe = ei if query is None else ei[np.asarray(query, bool)[ei]]
     # With the reach fixed, one grid over every bead serves all the chunks.
     whole = None if rise is None else SegmentGrid(p0[ei, :2], p1[ei, :2], (tau + w) / 2.0 + rise * cot + 1e-6)
+    bead_hi = None
+    if whole is not None and fixed is not None:
+        # A fixed bead whose strand neighbours are fixed too: leaving its pairs out changes the
+        # local-nearest verdict only of its neighbours' pairs at the shared end (fixed beads, no
+        # higher there), never of a pair on a bead that can move.
+        fx = np.asarray(fixed, bool)[ei]
+        pure = fx & ((prev_seg < 0) | fx[np.maximum(prev_seg, 0)]) & ((next_seg < 0) | fx[np.maximum(next_seg, 0)])
+        bead_hi = np.where(pure, btop, np.inf)
+        bead_lo = np.full(len(ei), np.inf)          # one-sided: only how far the bead is above
     passes = (("ext", qe), ("travel", np.nonzero(trav)[0])) if drags else (("ext", qe),)
     for name, rows in passes:
         key = "ploughs" if name == "ext" else "drags"
         if len(rows) == 0:
             continue
         q, row_of, tq = _samples(p0[rows], p1[rows], step)
+        level_on = bead_hi is not None and name == "ext"
+        if level_on:
+            q_low = np.minimum(p0[rows, 2], p1[rows, 2])[row_of]
         res[f"{name}_samples"] = int(len(q))
         line_of = rows[row_of]
         if name == "ext":
@@ -185,7 +205,8 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
             if batch and whole is not None and len(ei) <= lookback and btop.min() > q[:, 2].max() + tol:
                 last = np.minimum(np.arange(0, n, chunk) + chunk, n) - 1
                 hi_k = np.searchsorted(ei, line_of[last])
-                qi, si, d, ts = whole.closest(q[:, :2], (tau + w) / 2.0 + rise * cot + 1e-6)
+                qi, si, d, ts = whole.closest(q[:, :2], (tau + w) / 2.0 + rise * cot + 1e-6,
+                                              level=(q_low, bead_lo, bead_hi, floor - 1e-9) if level_on else None)
                 ok = si < hi_k[qi // chunk]
                 yield 0, n, qi[ok], si[ok], d[ok], ts[ok]
                 return
@@ -227,7 +248,9 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
                 if whole is not None:
                     mask = np.zeros(len(ei), bool)
                     mask[cand] = True
-                    qi, si, d, ts = whole.closest(cq[:, :2], reach, segs=mask)
+                    qi, si, d, ts = whole.closest(cq[:, :2], reach, segs=mask,
+                                                  level=(q_low[c0:c1], bead_lo, bead_hi, floor - 1e-9) if level_on
+                                                  else None)
                 else:
                     qi, ci, d, ts = closest_pairs(cq[:, :2], p0[ei[cand], :2], p1[ei[cand], :2], reach, step)
                     si = cand[ci]

@@ -812,3 +812,37 @@ def test_seam_count_does_not_depend_on_the_gap_costs(paths, D):
     n_cost, _ = order.seam_count(a[:, :2], a[:, 2:4], a[:, 4], np.zeros(2), D)
     n_zero, _ = order.seam_count(a[:, :2], a[:, 2:4], np.zeros(len(a)), np.zeros(2), D)
     assert n_cost == n_zero
+
+
+@pytest.mark.parametrize("name", list(SHAPES))
+def test_the_settle_leaves_out_only_level_pairs_of_fixed_beads(processed, name):
+    """With fixed rows (the lift's source lines), check_moves leaves out of `linear` only
+    pairs whose bead is fixed and no more than floor above the query's move (they can never
+    plough); a pair it lets in instead (a fixed bead's end next to a dropped one, no longer
+    behind it) can never plough either; every pair on a bead that can move is there as it was."""
+    from sublayer.core.interference import _moves, check_moves
+    _, params, res, _ = processed[name]
+    p0, p1, ext, trav = _moves(res[True][0])
+    zs = np.unique(np.round(p1[ext, 2], 1))
+    rng = np.random.default_rng(3)
+    dropped = 0
+    for z in zs[len(zs) // 3:len(zs) // 3 + 3]:
+        m = (np.abs(p0[:, 2] - z) < 0.35) & (np.abs(p1[:, 2] - z) < 0.35)
+        a, b, e, t = p0[m], p1[m], ext[m], trav[m]
+        fixed = rng.random(len(a)) < 0.7
+        got = []
+        for fx in (None, fixed):
+            lin: list = []
+            check_moves(a, b, e, t, params.w, params.tau, params.alpha_deg, -1.0, drags=False, linear=lin,
+                        rise=0.6, fixed=fx, floor=0.017)
+            cols = [np.concatenate(x) for x in zip(*lin)] if lin else [np.zeros(0)] * 6
+            got.append(set(zip(*(c.tolist() for c in cols))))
+        full, part = got
+        for qr, br, *_ in full - part:
+            assert fixed[br] and max(a[br, 2], b[br, 2]) - min(a[qr, 2], b[qr, 2]) <= 0.017
+            dropped += 1
+        for qr, br, ts, *_ in part - full:
+            zb = a[br, 2] + (b[br, 2] - a[br, 2]) * ts
+            assert fixed[br] and zb - min(a[qr, 2], b[qr, 2]) <= 0.017
+        assert {p for p in full if not fixed[p[1]]} == {p for p in part if not fixed[p[1]]}
+    assert dropped > 0
