@@ -6,8 +6,9 @@
 
 Jobs come from bench/make_jobs.py (bench/out/<mesh>.stl + <mesh>_h*_n*_prusa.gcode). Each job
 runs the same engine twice in one process, in place (no reordering) and ordered, and prints side
-by side: the ordering's time per layer (p50/p99/max against order.time_budget), the added time
-against the core stage (anti-aliasing), seams per layer for the slicer's order, the greedy start
+by side: the ordering's time per layer (p50/p99/max against order.time_budget), its CPU total
+against the core stage (a whole `process_file` run without ordering, --no-reorder --no-check;
+issue 3's target: <= 0.5), the added time against the anti-aliasing alone, seams per layer for the slicer's order, the greedy start
 and the search's result, and the checker's ploughs and drags per 10k samples for both outputs
 (GCodeZAA, measured on a 60 mm dome: 120 / 1370 per 10k; target <= 5 / 5).
 """
@@ -17,6 +18,7 @@ import os
 import re
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -113,6 +115,13 @@ def run_job(gcode: Path, mesh_path: Path, stages: bool = False) -> dict:
     pipeline.order_layer = inner
     res["cpu_order"] = np.array(cpu_order) * 1e3
     res["stages"] = stage_cpu
+    # The core stage as issue 3's target means it: the whole run without ordering (parse, mesh,
+    # anti-alias, write; --no-reorder --no-check), CPU time.
+    with tempfile.TemporaryDirectory() as tmp:
+        c0 = time.process_time()
+        pipeline.process_file(str(gcode), str(mesh_path), os.path.join(tmp, "out.gcode"), config=cfg,
+                              transform="none", reorder=False, check=False)
+        res["cpu_core"] = time.process_time() - c0
     return res
 
 
@@ -133,8 +142,10 @@ def report(name: str, r: dict) -> list[str]:
         f"  order CPU per layer   p50 {np.percentile(r['cpu_order'], 50):.1f} ms, p99 {np.percentile(r['cpu_order'], 99):.1f} ms, "
         f"max {r['cpu_order'].max():.1f} ms; total {r['cpu_order'].sum() / 1e3:.2f} s CPU "
         f"(passes: in place {a['cpu']:.2f} s, ordered {o['cpu']:.2f} s CPU)",
+        f"  vs the core stage     order CPU {r['cpu_order'].sum() / 1e3:.2f} s = {r['cpu_order'].sum() / 1e3 / r['cpu_core']:.2f} x "
+        f"process_file --no-reorder --no-check ({r['cpu_core']:.2f} s CPU; target <= 0.5)",
         f"  time                  in place {a['total']:.2f} s, ordered {o['total']:.2f} s; added {added:.2f} s = "
-        f"{added / max(core, 1e-9):.2f} x the core stage (anti-alias {core:.2f} s); order alone {t_order.sum() / 1e3:.2f} s",
+        f"{added / max(core, 1e-9):.2f} x the anti-aliasing alone ({core:.2f} s); order alone {t_order.sum() / 1e3:.2f} s",
         f"  subpaths              {sum(p.get('subpaths', 0) for p in touched):,} from "
         f"{sum(p.get('touched', 0) for p in touched):,} touched paths; cycles broken {sum(p.get('cycles_broken', 0) for p in touched):,}",
         f"  seams per layer       slicer order {sb.mean():.2f}, greedy {sg.mean():.2f}, search {sa.mean():.2f} "
