@@ -8,9 +8,10 @@ Jobs come from bench/make_jobs.py (bench/out/<mesh>.stl + <mesh>_h*_n*_prusa.gco
 runs the same engine twice in one process, in place (no reordering) and ordered, and prints side
 by side: the ordering's time per layer (p50/p99/max against order.time_budget), its CPU total
 against the core stage (a whole `process_file` run without ordering, --no-reorder --no-check;
-issue 3's target: <= 0.5), the added time against the anti-aliasing alone, seams per layer for the slicer's order, the greedy start
-and the search's result, and the checker's ploughs and drags per 10k samples for both outputs
-(GCodeZAA, measured on a 60 mm dome: 120 / 1370 per 10k; target <= 5 / 5).
+issue 3's target: <= 0.5), the added time against the anti-aliasing alone, seams per layer for
+the slicer's order, the greedy start and the search's result, and the checker's ploughs and drags
+per 10k samples for both outputs (GCodeZAA, measured on a 60 mm dome: 120 / 1370 per 10k;
+target <= 5 / 5).
 """
 from __future__ import annotations
 
