@@ -123,7 +123,8 @@ class SegmentGrid:
         ax, ay, bx, by = self.a[:, 0], self.a[:, 1], self.b[:, 0], self.b[:, 1]
         i0 = np.floor((np.minimum(ax, bx) - r - lo[0]) / c).astype(np.int64)
         i1 = np.floor((np.maximum(ax, bx) + r - lo[0]) / c).astype(np.int64)
-        i0, i1 = np.clip(i0, 0, nx - 1), np.clip(i1, 0, nx - 1)
+        # (np.minimum/np.maximum: np.clip's own overhead is most of its cost on these sizes.)
+        i0, i1 = np.minimum(np.maximum(i0, 0), nx - 1), np.minimum(np.maximum(i1, 0), nx - 1)
         ncol = i1 - i0 + 1
         s = np.repeat(np.arange(S), ncol)
         col = i0[s] + _runs(ncol)
@@ -135,12 +136,13 @@ class SegmentGrid:
         with np.errstate(divide="ignore", invalid="ignore"):
             ta = np.where(flat, 0.0, (x0 - ax[s]) / dx)
             tb = np.where(flat, 1.0, (x1 - ax[s]) / dx)
-        t0 = np.clip(np.minimum(ta, tb), 0.0, 1.0)
-        t1 = np.clip(np.maximum(ta, tb), 0.0, 1.0)
+        # (Only cells come of these: a zero's sign cannot matter.)
+        t0 = np.minimum(np.maximum(np.minimum(ta, tb), 0.0), 1.0)
+        t1 = np.minimum(np.maximum(np.maximum(ta, tb), 0.0), 1.0)
         y0, y1 = ay[s] + dy * t0, ay[s] + dy * t1
         j0 = np.floor((np.minimum(y0, y1) - r - lo[1]) / c).astype(np.int64)
         j1 = np.floor((np.maximum(y0, y1) + r - lo[1]) / c).astype(np.int64)
-        j0, j1 = np.clip(j0, 0, ny - 1), np.clip(j1, 0, ny - 1)
+        j0, j1 = np.minimum(np.maximum(j0, 0), ny - 1), np.minimum(np.maximum(j1, 0), ny - 1)
         nrow = j1 - j0 + 1
         k = np.repeat(col * ny + j0, nrow) + _runs(nrow)
         seg = np.repeat(s, nrow)
