@@ -136,6 +136,12 @@ def _boxes_meet(lo: np.ndarray, hi: np.ndarray, blo: np.ndarray, bhi: np.ndarray
     return hits > 0
 
 
+def _distinct(x: np.ndarray) -> np.ndarray:
+    """np.unique(x) for an integer array (sorted, each once), without np.unique's overhead."""
+    x = np.sort(x)
+    return x[np.concatenate([[True], x[1:] != x[:-1]])] if len(x) else x
+
+
 def _settle(program: Program, items: list, paths: PathSet, params: Params, tol: float, top: float,
             reach: float, lifted: np.ndarray, iterations: int = 400) -> int | None:
     """The cascade of lifts in one replay: every pair the checker compares is kept with how
@@ -213,13 +219,13 @@ def _settle(program: Program, items: list, paths: PathSet, params: Params, tol: 
         n = hi - lo
         # The pairs just mended stay in the list: where a tip's vertex is held at the top, the
         # other keeps rising until the pair is mended.
-        active = np.unique(np.concatenate([pair_of_v[np.repeat(lo - np.cumsum(n) + n, n) + np.arange(int(n.sum()))],
+        active = _distinct(np.concatenate([pair_of_v[np.repeat(lo - np.cumsum(n) + n, n) + np.arange(int(n.sum()))],
                                            mend]))
         active = active[fix[active]]
     else:
         return None
     bad = depth_of(np.arange(len(qr))) > tol - _MARGIN
-    return int(len(np.unique(sample[bad])))
+    return int(len(_distinct(sample[bad])))
 
 
 def lift_ploughs(program: Program, items: list, paths: PathSet, params: Params, tol: float,

@@ -846,3 +846,11 @@ def test_the_settle_leaves_out_only_level_pairs_of_fixed_beads(processed, name):
             assert fixed[br] and zb - min(a[qr, 2], b[qr, 2]) <= 0.017
         assert {p for p in full if not fixed[p[1]]} == {p for p in part if not fixed[p[1]]}
     assert dropped > 0
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.integers(-5, 40), max_size=60))
+def test_the_lifts_distinct_is_np_unique(xs):
+    """lift._distinct (the settle's worklist and its count of samples left) is np.unique."""
+    x = np.asarray(xs, np.int64)
+    assert np.array_equal(lift._distinct(x), np.unique(x))
