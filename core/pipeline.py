@@ -272,6 +272,20 @@ def write_atomic(path: str, text: str) -> None:
         raise
 
 
+def find_placement(gcode_path: str, mesh_path: str, config: dict | None = None) -> str:
+    """Where `sublayer process` would put the mesh for this G-code (transform auto, fit
+    checked on every layer), as an explicit transform 'x,y,z' in mm: a live print given it is
+    placed from its first line instead of from its first layers. Raises SublayerError (a
+    one-line message) when the two do not belong together."""
+    from . import mesh as mesh_mod
+    cfg = config if config is not None else defaults()
+    program = parse(read_text(gcode_path), name=gcode_path, strict=True)
+    mesh, _ = mesh_mod.load_mesh(mesh_path)
+    lay = layers_mod.split(program)
+    placed = place_for(program, lay, mesh, "auto", params_for(program, cfg), gcode_path)
+    return ",".join(f"{float(v):.4f}" for v in placed.offset)
+
+
 def process_file(gcode_path: str, mesh_path: str, out_path: str, config: dict | None = None,
                  transform: str = "auto", progress: Callable[[float], None] | None = None,
                  reorder: bool = True, backend: str = "auto", overrides: dict | None = None,

@@ -134,3 +134,26 @@ def test_stream_equals_offline_with_arcs(tmp_path):
     mesh, _ = mesh_mod.load_mesh(M / "wedge10.stl")
     live = stream_through(stream.make_engine(mesh, "none", cfg), [l for l in text.split("\n") if l])
     assert live == out
+
+
+def test_a_live_print_placed_from_the_file_is_anti_aliased_from_its_second_layer(tmp_path):
+    # The plugin finds the placement from the file on disk (find_placement) and hands it to
+    # the daemon: the live engine is placed at once, and its output is the offline command's
+    # (transform auto) without the layers an auto placement would pass while it registers.
+    text = strip_comments((G / "dome_h0.6_prusa_rel.gcode").read_text())
+    src = tmp_path / "in.gcode"
+    src.write_text(text)
+    offline = tmp_path / "out.gcode"
+    pipeline.process_file(str(src), str(M / "dome.stl"), str(offline))
+    placement = pipeline.find_placement(str(src), str(M / "dome.stl"))
+    mesh, _ = mesh_mod.load_mesh(M / "dome.stl")
+    lines = [l for l in text.split("\n") if l]
+    eng = stream.make_engine(mesh, placement, defaults())
+    live = stream_through(eng, lines)
+    assert live == commands(offline.read_text())
+    auto = stream.make_engine(mesh, "auto", defaults())
+    stream_through(auto, lines)
+    assert eng.status()["passed"] == 1 < auto.status()["passed"]
+    # a G-code the mesh does not belong to: one line naming the file
+    with pytest.raises(Exception, match="wedge10"):
+        pipeline.find_placement(str(G / "wedge10_h0.6_prusa_rel.gcode"), str(M / "dome.stl"))
