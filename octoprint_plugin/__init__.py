@@ -9,10 +9,13 @@ Events handled:
 - FileAdded: a G-code with a mesh (or a mesh with waiting G-codes) is queued for processing;
 - FileRemoved: forget a G-code waiting for its mesh;
 - PrintStarted: send the job's mesh to the daemon (or clear it, for already processed files);
-- PrintCancelling / PrintPaused / PrintResumed: tell the daemon (cancel / pause / resume) at
-  once: PrintPaused fires when OctoPrint starts pausing, so the daemon holds the printer within
-  one buffered move (and gives the pausing host's last lines their oks so it reaches Paused);
-  the cancel goes as OctoPrint starts cancelling, before its cancel script, so the script is
+- PrinterStateChanged to Pausing (and PrintPaused, if that came first) / PrintResumed /
+  PrintCancelling: tell the daemon (pause / resume / cancel) at once. Pause as OctoPrint starts
+  pausing: OctoPrint's PrintPaused waits for the answer to the M400 and M114 it sends, and
+  with a full layer buffer the daemon holds the ok for that M400, so PrintPaused alone came
+  10 s late (OctoPrint's positionLogWait); told at once, the daemon holds the printer within
+  one buffered move and gives the pausing host's last lines their oks so it reaches Paused.
+  The cancel goes as OctoPrint starts cancelling, before its cancel script, so the script is
   not dropped.
 """
 from __future__ import annotations
@@ -29,7 +32,7 @@ from octoprint.events import Events
 
 from . import association, config
 from .daemon_client import DaemonClient, DaemonError
-from .processing import METADATA_KEY, AlreadyProcessed, Job, run_job
+from .processing import METADATA_KEY, AlreadyProcessed, Job, full_config, run_job
 from .worker import Worker
 
 __version__ = "0.1.0"
@@ -41,6 +44,7 @@ _LIVE_EVENTS = {
     Events.PRINT_PAUSED: "pause",
     Events.PRINT_RESUMED: "resume",
 }
+_PAUSING = "PAUSING"      # OctoPrint's state id while it pauses
 
 
 def _walk(entries: Dict[str, Any]) -> Iterator[Dict[str, Any]]:
@@ -69,6 +73,7 @@ class SublayerPlugin(
         self._progress: Dict[str, float] = {}
         self._results: List[Dict[str, Any]] = []  # recent results and errors, newest last
         self._daemon_status: Dict[str, Any] = {"reachable": None}
+        self._paused_sent = False  # the daemon was told to pause for the pause in progress
 
     # ~~ lifecycle
 
@@ -316,9 +321,25 @@ class SublayerPlugin(
             with self._lock:
                 self._waiting.pop(payload.get("path"), None)
         elif event == Events.PRINT_STARTED:
+            self._paused_sent = False
             self._print_started(payload)
+        elif event == Events.PRINTER_STATE_CHANGED and payload.get("state_id") == _PAUSING:
+            self._live_action("pause")
         elif event in _LIVE_EVENTS:
-            self._job_action(_LIVE_EVENTS[event])
+            self._live_action(_LIVE_EVENTS[event])
+
+    def _live_action(self, action: str) -> None:
+        # One pause per pause: the Pausing state and PrintPaused both announce it. PrintPaused
+        # also comes after a resume that overtook the pause (OctoPrint fires it once its M114
+        # is answered): only a printer still pausing or paused is paused.
+        if action == "pause" and self._printer is not None and not (
+                self._printer.is_pausing() or self._printer.is_paused()):
+            return
+        with self._lock:
+            if action == "pause" and self._paused_sent:
+                return
+            self._paused_sent = action == "pause"
+        self._job_action(action)
 
     def _file_added(self, payload: Dict[str, Any]) -> None:
         if payload.get("storage") != LOCAL or payload.get("operation", "add") != "add":
@@ -358,13 +379,29 @@ class SublayerPlugin(
                 mesh = self._mesh_for(path)
         transform = self._settings.get(["transform"]) or "auto"
         mesh_disk = self._file_manager.path_on_disk(LOCAL, mesh) if mesh else None
-        self._sender.submit(None, lambda: self._send_mesh(path, mesh, mesh_disk, transform))
+        gcode_disk = self._file_manager.path_on_disk(LOCAL, path) if mesh else None
+        self._sender.submit(None, lambda: self._send_mesh(path, mesh, mesh_disk, transform, gcode_disk))
 
-    def _send_mesh(self, path: str, mesh: Optional[str], mesh_disk: Optional[str], transform: str) -> None:
+    def _placement(self, gcode_disk: Optional[str], mesh_disk: str, transform: str) -> str:
+        """The mesh's placement found from the whole file, as `sublayer process` finds it: the
+        daemon then places it from the print's first line, not from its first layers (which it
+        passes through meanwhile). 'auto' when it cannot be found: the daemon's own placement
+        and fit check decide."""
+        if transform != "auto" or not gcode_disk:
+            return transform
+        try:
+            from sublayer.core.pipeline import find_placement
+            return find_placement(gcode_disk, mesh_disk, full_config(self._core_config()))
+        except Exception as e:  # noqa: BLE001 - any failure leaves the decision to the daemon
+            self._logger.info("Placement of %s from the file: %s; the daemon places it", mesh_disk, e)
+            return "auto"
+
+    def _send_mesh(self, path: str, mesh: Optional[str], mesh_disk: Optional[str], transform: str,
+                   gcode_disk: Optional[str] = None) -> None:
         client = self._daemon()
         try:
             if mesh_disk:
-                client.put_mesh(mesh_disk, transform)
+                client.put_mesh(mesh_disk, self._placement(gcode_disk, mesh_disk, transform))
                 self._send({"type": "live", "path": path, "mesh": mesh})
             else:
                 # Clear a mesh left from an earlier job: this print passes through unmodified.

@@ -285,8 +285,13 @@ def live(server, tmp_path_factory):
 
         record["proxied"] = wait_for(proxied_with_mesh, 10, 0.1, "the daemon's status through the plugin")
         wait_for(lambda: len(_extrusions(peer.received[first:])) > 50, 20, 0.02, "the dome at the printer")
+        t_pause = time.monotonic()
         server.post("/api/job", json={"command": "pause", "action": "pause"})
-        record["paused"] = wait_for(lambda: daemon.status()["job"]["paused"], 10, 0.05, "daemon paused")
+        record["paused"] = wait_for(lambda: daemon.status()["job"]["paused"], 10, 0.02, "daemon paused")
+        record["pause_seen_s"] = time.monotonic() - t_pause
+        # OctoPrint takes a resume only once Paused (it waits for its M400/M114 to be answered,
+        # up to its positionLogWait of 10 s); the daemon held the printer as it started pausing.
+        wait_for(lambda: state() == "Paused", 20, 0.05, "OctoPrint paused")
         server.post("/api/job", json={"command": "pause", "action": "resume"})
         wait_for(lambda: not daemon.status()["job"]["paused"], 10, 0.05, "daemon resumed")
         record["resumed"] = True
@@ -331,6 +336,10 @@ def test_live_mode_offers_the_daemon_link(server, live):
 def test_print_start_sends_the_mesh_and_pause_resume_reach_the_daemon(live):
     assert live["mesh"]["name"] == "dome_live.stl"
     assert live["paused"] and live["resumed"]
+    # as OctoPrint starts pausing, not once it is Paused (which can be 10 s later with a full
+    # layer buffer: that is when PrintPaused fires)
+    print(f"pause seen by the daemon after {live['pause_seen_s']:.3f} s")
+    assert live["pause_seen_s"] < 5
     assert live["proxied"]["job"]["mesh"]["name"] == "dome_live.stl"  # the tab's status source
 
 
@@ -362,3 +371,12 @@ def test_printer_received_anti_aliased_lines(live):
         pytest.xfail(f"daemon passed the print through: {refused[0]}")
     assert wedge["status"]["counters"]["layers_processed"] > 0
     assert _aa_extrusions(wedge["received"], wedge["source_z"])
+
+
+def test_the_mesh_is_placed_from_the_file_so_only_the_first_layer_passes(live):
+    # The plugin finds the placement from the G-code on disk and sends it with the mesh: the
+    # daemon does not pass layers through while it registers the mesh on the first layers.
+    wedge = live["wedge"]["status"]
+    assert wedge["counters"]["layers_processed"] > 0
+    assert set(wedge["counters"]["passed_reasons"]) <= {"first layer"}
+    assert len(wedge["job"]["transform"].split(",")) == 3

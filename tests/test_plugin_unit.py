@@ -478,3 +478,67 @@ def test_daemon_client_errors_are_one_line_and_name_the_daemon():
         DaemonClient("").status()
     with pytest.raises(ValueError, match="stop"):
         DaemonClient("http://127.0.0.1:9").job("stop")
+
+
+def test_a_live_print_gets_the_placement_the_offline_command_finds(fresh):
+    from sublayer.core.pipeline import find_placement
+
+    g, m = os.path.join(GCODE, "wedge10_h0.6_prusa_rel.gcode"), os.path.join(MESHES, "wedge10.stl")
+    placement = fresh.plugin._placement(g, m, "auto")
+    assert placement == find_placement(g, m) and len(placement.split(",")) == 3
+    # A transform set in the settings is sent as it is; a pair that does not belong together
+    # (or a file that cannot be read) is left to the daemon's own placement and fit check.
+    assert fresh.plugin._placement(g, m, "none") == "none"
+    assert fresh.plugin._placement(os.path.join(GCODE, "dome_h0.6_prusa_rel.gcode"), m, "auto") == "auto"
+    assert fresh.plugin._placement(os.path.join(GCODE, "missing.gcode"), m, "auto") == "auto"
+    assert fresh.plugin._placement(None, m, "auto") == "auto"
+
+
+def test_the_daemon_is_told_to_pause_as_octoprint_starts_pausing_and_only_once(fresh, monkeypatch):
+    # OctoPrint's PrintPaused comes only once its M400/M114 are answered, and the daemon holds
+    # the ok for that M400 while its buffer is full: the Pausing state is the moment to tell it.
+    calls = []
+
+    class Client:
+        def job(self, action):
+            calls.append(action)
+            return {"action": action}
+
+    class Printer:
+        state = "PRINTING"
+
+        def is_pausing(self):
+            return self.state == "PAUSING"
+
+        def is_paused(self):
+            return self.state == "PAUSED"
+
+    printer = Printer()
+    monkeypatch.setattr(fresh.plugin, "_through_daemon", lambda: True)
+    monkeypatch.setattr(fresh.plugin, "_daemon", lambda: Client())
+    monkeypatch.setattr(fresh.plugin, "_printer", printer)
+
+    def state(s):
+        printer.state = s
+        fresh.plugin.on_event("PrinterStateChanged", {"state_id": s})
+
+    def event(name):
+        fresh.plugin.on_event(name, {"path": "x.gcode", "origin": "local"})
+
+    state("PRINTING")
+    state("PAUSING")
+    assert fresh.plugin._sender.join(10)
+    assert calls == ["pause"]
+    event("PrintPaused")                 # the same pause, announced again
+    state("PAUSED")
+    state("RESUMING")
+    event("PrintResumed")
+    state("PAUSED")
+    event("PrintPaused")                 # a pause whose Pausing was not seen
+    state("RESUMING")
+    event("PrintResumed")
+    state("PRINTING")
+    event("PrintPaused")                 # late: the resume overtook it, the printer prints
+    event("PrintCancelling")
+    assert fresh.plugin._sender.join(10)
+    assert calls == ["pause", "resume", "pause", "resume", "cancel"]
