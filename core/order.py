@@ -788,14 +788,18 @@ def _model_sides(loops_open: list, loops: list) -> list[float]:
     of its longest edge, tested against every loop at once (even-odd rule)."""
     probes = []
     for pts in loops_open:
-        seg = np.roll(pts, -1, axis=0) - pts
+        seg = np.concatenate([pts[1:], pts[:1]]) - pts       # np.roll(pts, -1, 0), without its overhead
         k = int(np.argmax(np.einsum("ij,ij->i", seg, seg)))
         ln = max(float(np.linalg.norm(seg[k])), 1e-12)
         nrm = np.array([-seg[k, 1], seg[k, 0]]) / ln
         probes.append(pts[k] + seg[k] / 2 + nrm * 1e-3 * max(1.0, ln))
     probes = np.asarray(probes)
     a = np.vstack([l for l in loops])
-    b = np.vstack([np.roll(l, -1, axis=0) for l in loops])
+    # Each loop's points rolled by one (the next point, the first after the last), at once.
+    size = np.array([len(l) for l in loops])
+    nxt = np.arange(len(a)) + 1
+    nxt[np.cumsum(size) - 1] = np.cumsum(size) - size
+    b = a[nxt]
     crossings = np.zeros(len(probes), np.int64)
     for c0 in range(0, len(a), 4096):
         aa, bb = a[c0:c0 + 4096], b[c0:c0 + 4096]

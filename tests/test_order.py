@@ -854,3 +854,26 @@ def test_the_lifts_distinct_is_np_unique(xs):
     """lift._distinct (the settle's worklist and its count of samples left) is np.unique."""
     x = np.asarray(xs, np.int64)
     assert np.array_equal(lift._distinct(x), np.unique(x))
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.integers(3, 9), min_size=1, max_size=5), st.integers(0, 1000))
+def test_model_sides_is_the_rolled_even_odd_rule(sizes, seed):
+    """_model_sides (next points by index, not np.roll) gives each loop's side as a probe left
+    of its longest edge counted against every edge of every loop, one by one."""
+    rng = np.random.default_rng(seed)
+    loops = [rng.uniform(-5, 5, (n, 2)) for n in sizes]
+    got = order._model_sides(loops, loops)
+    edges = [(l[i], np.roll(l, -1, axis=0)[i]) for l in loops for i in range(len(l))]
+    for pts, side in zip(loops, got):
+        seg = np.roll(pts, -1, axis=0) - pts
+        k = int(np.argmax(np.einsum("ij,ij->i", seg, seg)))
+        ln = max(float(np.linalg.norm(seg[k])), 1e-12)
+        probe = pts[k] + seg[k] / 2 + np.array([-seg[k, 1], seg[k, 0]]) / ln * 1e-3 * max(1.0, ln)
+        inside = 0
+        for p, q in edges:
+            if (p[1] > probe[1]) != (q[1] > probe[1]):
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    x = p[0] + (probe[1] - p[1]) * (q[0] - p[0]) / (q[1] - p[1])
+                inside += bool(x > probe[0])
+        assert side == (1.0 if inside % 2 else -1.0)
