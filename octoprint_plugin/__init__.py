@@ -274,6 +274,12 @@ class SublayerPlugin(
 
         with self._lock:
             self._progress[job.gcode] = 0.0
+            # The pair as it is now, when it is processed: an event that saw the G-code while
+            # it was still being written (the mesh's FileAdded, handled as the G-code lands)
+            # recorded a size and time the finished file no longer has, and the G-code's own
+            # FileAdded would queue the same pair again.
+            if self._tried.get(job.gcode, (job.mesh,))[0] == job.mesh:
+                self._tried[job.gcode] = self._pair_stamp(job.gcode, job.mesh)
         self._send({"type": "progress", "path": job.gcode, "progress": 0.0})
         try:
             result = run_job(job, self._file_manager, self.get_plugin_data_folder(), progress)

@@ -542,3 +542,32 @@ def test_the_daemon_is_told_to_pause_as_octoprint_starts_pausing_and_only_once(f
     event("PrintCancelling")
     assert fresh.plugin._sender.join(10)
     assert calls == ["pause", "resume", "pause", "resume", "cancel"]
+
+
+def test_a_pair_queued_while_its_gcode_was_being_written_is_not_queued_again(fresh, monkeypatch):
+    # The mesh's FileAdded can be handled while the G-code is still being written: the pair is
+    # recorded with the half-written file's size and time. The job runs on the finished file,
+    # and the G-code's own FileAdded, handled after it, must not queue the same pair again.
+    fresh.settings.set(["plugins", "sublayer", "nozzle", "outer_diameter"], -1)   # fails fast
+    fresh.add(WEDGE_MESH, "wedge10.stl")
+    path = fresh.add(WEDGE_GCODE, "wedge10.gcode")
+    fresh.settle()
+    fresh.messages.clear()
+    fresh.plugin._tried.pop(path, None)
+    real = fresh.plugin._pair_stamp
+    seen = []
+
+    def stamp(gcode, mesh):           # the first look is at the file mid-upload
+        seen.append(gcode)
+        return (mesh, 1, 100, 1, 100) if len(seen) == 1 else real(gcode, mesh)
+
+    monkeypatch.setattr(fresh.plugin, "_pair_stamp", stamp)
+    gate = threading.Event()
+    fresh.plugin._worker.submit("hold", gate.wait)          # the worker busy elsewhere
+    assert fresh.plugin.queue_processing(path, "wedge10.stl", once=True)
+    gate.set()
+    fresh.settle()
+    fresh.plugin._on_gcode_added(path)                         # its FileAdded, handled late
+    fresh.settle()
+    assert [m["type"] for m in fresh.messages].count("queued") == 1, fresh.messages
+    assert len(fresh.of_type("error")) == 1
