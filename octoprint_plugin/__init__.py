@@ -74,6 +74,10 @@ class SublayerPlugin(
         self._results: List[Dict[str, Any]] = []  # recent results and errors, newest last
         self._daemon_status: Dict[str, Any] = {"reachable": None}
         self._paused_sent = False  # the daemon was told to pause for the pause in progress
+        # G-code files whose FileAdded was handled, with their size and time then: a mesh's
+        # FileAdded handled while a G-code is still being written must leave it to its own.
+        self._landed: Dict[str, tuple] = {}
+        self._started = time.time()
 
     # ~~ lifecycle
 
@@ -201,22 +205,35 @@ class SublayerPlugin(
             if path not in candidates and association.find_mesh(path, meshes, names) == mesh:
                 candidates.append(path)
         for path in candidates:
+            if not self._has_landed(path):
+                continue            # still being written: its own FileAdded pairs it
             chosen = self._meta(path).get("chosen_mesh")
             if chosen and chosen != mesh:
                 continue
             if self._file_manager.file_exists(LOCAL, path) and not self._is_processed(path):
                 self.queue_processing(path, mesh, once=True)
 
+    def _file_stamp(self, path: str) -> tuple:
+        """A file's time and size on disk (None, None when it is not there)."""
+        try:
+            st = os.stat(self._file_manager.path_on_disk(LOCAL, path))
+            return st.st_mtime_ns, st.st_size
+        except OSError:
+            return None, None
+
     def _pair_stamp(self, gcode: str, mesh: str) -> tuple:
         """The pair as files on disk: a re-upload of either changes it."""
-        stamp: list = [mesh]
-        for path in (gcode, mesh):
-            try:
-                st = os.stat(self._file_manager.path_on_disk(LOCAL, path))
-                stamp += [st.st_mtime_ns, st.st_size]
-            except OSError:
-                stamp += [None, None]
-        return tuple(stamp)
+        return (mesh,) + self._file_stamp(gcode) + self._file_stamp(mesh)
+
+    def _has_landed(self, path: str) -> bool:
+        """The G-code's FileAdded was handled and the file is as it was then, or it was there,
+        complete, before OctoPrint started."""
+        now = self._file_stamp(path)
+        with self._lock:
+            seen = self._landed.get(path)
+        if seen is not None:
+            return seen == now
+        return now[0] is not None and now[0] < self._started * 1e9
 
     def _output_for(self, path: str) -> str:
         naming = self._settings.get(["output_naming"])
@@ -274,12 +291,6 @@ class SublayerPlugin(
 
         with self._lock:
             self._progress[job.gcode] = 0.0
-            # The pair as it is now, when it is processed: an event that saw the G-code while
-            # it was still being written (the mesh's FileAdded, handled as the G-code lands)
-            # recorded a size and time the finished file no longer has, and the G-code's own
-            # FileAdded would queue the same pair again.
-            if self._tried.get(job.gcode, (job.mesh,))[0] == job.mesh:
-                self._tried[job.gcode] = self._pair_stamp(job.gcode, job.mesh)
         self._send({"type": "progress", "path": job.gcode, "progress": 0.0})
         try:
             result = run_job(job, self._file_manager, self.get_plugin_data_folder(), progress)
@@ -326,6 +337,7 @@ class SublayerPlugin(
         elif event == Events.FILE_REMOVED:
             with self._lock:
                 self._waiting.pop(payload.get("path"), None)
+                self._landed.pop(payload.get("path"), None)
         elif event == Events.PRINT_STARTED:
             self._paused_sent = False
             self._print_started(payload)
@@ -355,6 +367,8 @@ class SublayerPlugin(
         path, name = payload.get("path") or "", payload.get("name") or ""
         try:
             if association.is_gcode(name):
+                with self._lock:
+                    self._landed[path] = self._file_stamp(path)
                 self._on_gcode_added(path)
             elif association.is_mesh(name):
                 self._on_mesh_added(path)

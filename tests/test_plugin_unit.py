@@ -544,30 +544,27 @@ def test_the_daemon_is_told_to_pause_as_octoprint_starts_pausing_and_only_once(f
     assert calls == ["pause", "resume", "pause", "resume", "cancel"]
 
 
-def test_a_pair_queued_while_its_gcode_was_being_written_is_not_queued_again(fresh, monkeypatch):
-    # The mesh's FileAdded can be handled while the G-code is still being written: the pair is
-    # recorded with the half-written file's size and time. The job runs on the finished file,
-    # and the G-code's own FileAdded, handled after it, must not queue the same pair again.
+def test_a_mesh_arriving_while_its_gcode_is_being_written_leaves_it_to_the_gcodes_own_event(fresh):
+    # The mesh's FileAdded can be handled while the G-code of the same name is still being
+    # written (the two land together): queued then, the job could read a half-written file,
+    # and the G-code's own FileAdded queued the same pair again (a bad setting reported twice,
+    # seen in a fresh-clone CI run).
     fresh.settings.set(["plugins", "sublayer", "nozzle", "outer_diameter"], -1)   # fails fast
     fresh.add(WEDGE_MESH, "wedge10.stl")
-    path = fresh.add(WEDGE_GCODE, "wedge10.gcode")
     fresh.settle()
     fresh.messages.clear()
-    fresh.plugin._tried.pop(path, None)
-    real = fresh.plugin._pair_stamp
-    seen = []
-
-    def stamp(gcode, mesh):           # the first look is at the file mid-upload
-        seen.append(gcode)
-        return (mesh, 1, 100, 1, 100) if len(seen) == 1 else real(gcode, mesh)
-
-    monkeypatch.setattr(fresh.plugin, "_pair_stamp", stamp)
-    gate = threading.Event()
-    fresh.plugin._worker.submit("hold", gate.wait)          # the worker busy elsewhere
-    assert fresh.plugin.queue_processing(path, "wedge10.stl", once=True)
-    gate.set()
+    with open(WEDGE_GCODE, "rb") as f:
+        data = f.read()
+    disk = os.path.join(os.path.dirname(fresh.disk("wedge10.stl")), "wedge10.gcode")
+    with open(disk, "wb") as f:                       # on disk, its FileAdded not handled yet
+        f.write(data[: len(data) // 2])
+    fresh.plugin._on_mesh_added("wedge10.stl")
     fresh.settle()
-    fresh.plugin._on_gcode_added(path)                         # its FileAdded, handled late
+    assert fresh.of_type("queued") == []
+    with open(disk, "wb") as f:                       # the upload finishes, its event comes
+        f.write(data)
+    fresh.plugin.on_event("FileAdded", {"storage": "local", "path": "wedge10.gcode", "name": "wedge10.gcode",
+                                        "type": ["machinecode", "gcode"]})
+    fresh.plugin._on_mesh_added("wedge10.stl")        # a late look from the mesh's side
     fresh.settle()
-    assert [m["type"] for m in fresh.messages].count("queued") == 1, fresh.messages
-    assert len(fresh.of_type("error")) == 1
+    assert len(fresh.of_type("queued")) == 1 and len(fresh.of_type("error")) == 1, fresh.messages
