@@ -190,6 +190,10 @@ class PrinterSide:
         self._write(b"M105\n")
         self.pump()
 
+    def job_lines_in_flight(self) -> bool:
+        """The printer has not yet answered a job line sent to it."""
+        return any(e.tag == "job" for e in self._inflight) or bool(self._rewind)
+
     def send_immediate(self, command: str) -> None:
         self._immediate.append(command)
         self.pump()

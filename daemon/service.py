@@ -99,6 +99,7 @@ class Daemon:
         self._mesh_factory: Optional[Callable[[], LayerEngine]] = None
         self.job = {"active": False, "paused": False, "aborted": False}
         self._pause_extra = 0
+        self._m400_hold = False     # an M400 sent while paused, answered once the printer is idle
         self._host_batch = self._wake_due = False   # see host_batch()
         self.last_layer: Optional[dict] = None
         self._details: OrderedDict[int, dict] = OrderedDict()
@@ -185,9 +186,15 @@ class Daemon:
             self._cancel(f"cancel marker {command!r}")
         if not self.job["active"] and code in MOTION:
             self.job["active"] = True
-        if self.assembler.accept(command):
-            return True
-        return self._pause_slack(1) > 0
+        ok = self.assembler.accept(command) or self._pause_slack(1) > 0
+        if ok and code == "M400" and self.job["paused"] and self.printer.job_lines_in_flight():
+            # M400 means "moves finished": answered at once, its ok can overtake the host's own
+            # follow-up (OctoPrint queues its pause M114 as the M400 goes out, and with the ok
+            # already in it waits 10 s for a position). Held until the printer has answered the
+            # job lines it already had, as the printer itself would.
+            self._m400_hold = True
+            return False
+        return ok
 
     def _pause_slack(self, wanted: int) -> int:
         """While paused, a host finishing its pause (its in-flight line, M400, M114, a pause
@@ -285,6 +292,13 @@ class Daemon:
         # As many withheld oks as lines fit, and at least one for every line that already left
         # the buffer (as Marlin oks a command once it is taken from its queue): a host with
         # several lines in flight is never left waiting for an ok after the buffer drained.
+        if self._m400_hold:
+            if self.job["paused"] and self.printer.job_lines_in_flight():
+                return
+            self._m400_hold = False
+            if self.job["paused"] and self.host.owed_oks:
+                self.host.release_oks(1)    # the M400's, given its slack share when it came
+                return
         owed = self.host.owed_oks
         if owed:
             room = self.assembler.room()

@@ -121,6 +121,31 @@ async def test_pause_holds_and_resume_continues_in_order(tmp_path):
             host.close()
 
 
+async def test_an_m400_while_paused_is_answered_once_the_printer_has_answered_its_lines(tmp_path):
+    # OctoPrint pauses with M400 then M114, queuing the M114 as the M400 goes out: an ok for
+    # the M400 that overtakes that (the daemon has room for it at once) left OctoPrint waiting
+    # its 10 s for a position. The ok comes as the printer's would: once its moves are done.
+    from peers.host import numbered
+    cfg = harness.daemon_config(tmp_path)
+    with RawPrinter(cfg["printer"]["port"]) as printer:
+        async with harness.running_daemon(cfg, IdentityEngine) as d:
+            host = await _host(cfg)
+            printer.hold.set()                      # the printer takes lines, answers none
+            await asyncio.to_thread(host.print_lines, JOB[:70])     # a layer and a bit
+            await harness.until(lambda: d.printer.job_lines_in_flight(), 5, "a job line at the printer")
+            await d.job_action("pause")
+            host.ser.write(numbered(71, "M400"))
+            await asyncio.sleep(0.3)
+            assert host.ser.in_waiting == 0          # no ok while the printer owes its answer
+            printer.release()
+            assert (await asyncio.to_thread(host.wait_ok)).startswith("ok")
+            # idle printer: an M400 is answered at once
+            host.ser.write(numbered(72, "M400"))
+            assert (await asyncio.to_thread(host.wait_ok)).startswith("ok")
+            await d.job_action("resume")
+            host.close()
+
+
 async def test_engine_replacement_reaches_the_printer_in_place(tmp_path):
     class Marking(IdentityEngine):
         def process(self, k):
