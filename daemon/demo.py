@@ -47,11 +47,16 @@ def main() -> int:
     print(report["table"])
     print(f"   report: {OUT / 'report' / 'index.html'}")
 
-    step("3. sublayer serve --printer virtual --mesh wedge10.stl, and the print streamed through it")
-    return asyncio.run(_stream(cfg, str(mesh), str(flat06)))
+    # The placement found from the file, as the OctoPrint plugin sends it: the daemon then
+    # anti-aliases from the second layer instead of passing layers while it registers the mesh.
+    from sublayer.core.pipeline import find_placement
+    placement = find_placement(str(flat06), str(mesh), cfg)
+    step(f"3. sublayer serve --printer virtual --mesh wedge10.stl --transform {placement}, "
+         "and the print streamed through it")
+    return asyncio.run(_stream(cfg, str(mesh), str(flat06), placement))
 
 
-async def _stream(cfg: dict, mesh: str, gcode: str) -> int:
+async def _stream(cfg: dict, mesh: str, gcode: str, transform: str = "auto") -> int:
     from sublayer.daemon.sender import commands, send
     from sublayer.daemon.service import Daemon
 
@@ -60,7 +65,7 @@ async def _stream(cfg: dict, mesh: str, gcode: str) -> int:
     cfg["host"]["link"] = str(run_dir / "printer")
     cfg["api"]["state_dir"] = str(run_dir / "state")
     cfg["printer"]["virtual_speedup"] = 50
-    daemon = Daemon(cfg, mesh, "auto", "virtual")
+    daemon = Daemon(cfg, mesh, transform, "virtual")
     await daemon.start()
     runner = None
     try:
