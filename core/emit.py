@@ -22,14 +22,12 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
 from .antialias import Params, PathSet
 from . import travel as travel_mod
 from .gcode import ARC, MOVE, SETPOS, Program, fmt, move_lines
-from .spatial import PointGrid, sample_segments
 
 
 @dataclass
@@ -385,10 +383,12 @@ def _drop_idle_unretracts(out: list[str]) -> list[str]:
     drop: dict[int, str | None] = {}
     n = len(out)
     for i in range(n):
-        if not out[i].startswith(("G1 E", "G1 e", "g1 E", "g1 e", "G11", "g11")):
-            continue
-        m = _E_ONLY.match(out[i].rstrip("\r"))
-        fw = out[i].rstrip("\r").strip().upper() == "G11"
+        head = out[i][:4].upper()
+        if head != "G1 E" and head[:3] != "G11":
+            continue                # the common case, without a regex
+        line = out[i].rstrip("\r")
+        m = _E_ONLY.match(line)
+        fw = line.strip().upper() == "G11"
         if not fw and (m is None or float(m.group(1)) <= 0):
             continue
         j = i + 1

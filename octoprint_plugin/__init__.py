@@ -11,10 +11,10 @@ Events handled:
 - PrintStarted: send the job's mesh to the daemon (or clear it, for already processed files);
 - PrinterStateChanged to Pausing (and PrintPaused, if that came first) / PrintResumed /
   PrintCancelling: tell the daemon (pause / resume / cancel) at once. Pause as OctoPrint starts
-  pausing: OctoPrint's PrintPaused waits for the answer to the M400 and M114 it sends, and
-  with a full layer buffer the daemon holds the ok for that M400, so PrintPaused alone came
-  10 s late (OctoPrint's positionLogWait); told at once, the daemon holds the printer within
-  one buffered move and gives the pausing host's last lines their oks so it reaches Paused.
+  pausing: OctoPrint's PrintPaused comes only once the M400 and M114 it sends are answered
+  (with a full layer buffer that was up to its 10 s positionLogWait, the printer printing on);
+  told at once, the daemon holds the printer within one buffered move and gives the pausing
+  host's last lines their oks so it reaches Paused.
   The cancel goes as OctoPrint starts cancelling, before its cancel script, so the script is
   not dropped.
 """
@@ -23,7 +23,7 @@ from __future__ import annotations
 import os
 import threading
 import time
-from typing import Any, Dict, Iterator, List, Optional, Tuple
+from typing import Any, Dict, Iterator, List, Optional
 
 import flask
 import octoprint.plugin

@@ -8,7 +8,6 @@ import hashlib
 import io
 import os
 import threading
-import time
 
 import pytest
 from hypothesis import given, settings as hsettings, strategies as st
