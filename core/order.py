@@ -344,6 +344,13 @@ def self_plough(ps: PathSet, paths: np.ndarray, params: Params, band: float) -> 
     # Only a path's pairs with itself count here.
     v, g, dz, _, t = interference_pairs(ps, paths, params, e, own, e / 2, sample=params.w / 2, own_only=True,
                                         wanted=2 * band)
+    return _self_sums(ps, v, g, dz, t, band)
+
+
+def _self_sums(ps: PathSet, v: np.ndarray, g: np.ndarray, dz: np.ndarray, t: np.ndarray,
+               band: float) -> tuple[np.ndarray, np.ndarray]:
+    """self_plough's sums over pairs (interference_pairs' v, g, dz, t at its sampling); pairs
+    between two paths are ignored."""
     path_of_v = np.repeat(np.arange(len(ps)), np.diff(ps.off))
     pv = path_of_v[np.floor(v).astype(np.int64)]
     same = pv == path_of_v[g]
@@ -590,28 +597,36 @@ def _pieces(ps: PathSet, runs: list) -> tuple[PathSet, np.ndarray]:
 
 
 def constraint_edges(pieces: PathSet, params: Params, band: float, n_touched: int | None = None,
-                     pre: dict | None = None):
+                     pre: dict | None = None, own_out: dict | None = None):
     """Edges A -> B (A lower: print A first) between the pieces, the number of piece pairs
     whose two sides disagree (2-cycles, decided by the larger height difference) and each
     edge's weight (how deep the plough would be if it were violated, mm). Pieces from index
     n_touched on are untouched (flat at the layer's Z): no edge joins two of them. pre: what
     split_all stashed for these very pieces (their grid, and their vertices' pairs down to
-    band): only the samples inside the segments are paired here."""
+    band): only the samples inside the segments are paired here. own_out: given, the pieces'
+    pairs with themselves are made too, and own_out["self"] is what self_plough(pieces, ...,
+    band) gives for the touched pieces (the same samples: no second pairing)."""
     n = len(pieces)
     e = interference.eps(params.w, params.tau, params.alpha_deg, pieces.h)
     own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
-    keys = _fixed_keys(n, n_touched, same=True)
+    keys = _fixed_keys(n, n_touched, same=own_out is None)
     if pre is not None and "pairs" in pre:
         # A sample's pairs do not depend on the other samples: the vertices' are the split's
-        # (its pairs with its own piece, left out here, are dropped below).
-        pv, pg, pdz = pre["pairs"][:3]
+        # (its pairs with its own piece are dropped below, or summed for own_out).
+        pv, pg, pdz, _, pt = pre["pairs"]
         at_v = pv == np.floor(pv)
-        v, g, dz, _, _ = interference_pairs(pieces, np.arange(n), params, e, own, e / 2, sample=params.w / 2,
+        v, g, dz, _, t = interference_pairs(pieces, np.arange(n), params, e, own, e / 2, sample=params.w / 2,
                                             keys=keys, wanted=band, vertices=False, grid=pre.get("grid"))
         v, g, dz = np.concatenate([pv[at_v], v]), np.concatenate([pg[at_v], g]), np.concatenate([pdz[at_v], dz])
+        t = np.concatenate([pt[at_v], t])
     else:
-        v, g, dz, _, _ = interference_pairs(pieces, np.arange(n), params, e, own, e / 2, sample=params.w / 2,
+        v, g, dz, _, t = interference_pairs(pieces, np.arange(n), params, e, own, e / 2, sample=params.w / 2,
                                             keys=keys, wanted=band)
+    if own_out is not None:
+        # Pairs beyond 2 band add nothing to the sums, and the reach self_plough would use
+        # (its paths' span) holds every pair that does.
+        big = np.abs(dz) > 2 * band
+        own_out["self"] = _self_sums(pieces, v[big], g[big], dz[big], t[big], band)
     if n == 0 or len(v) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), 0, np.zeros(0)
     path_of_v = np.repeat(np.arange(n), np.diff(pieces.off))
@@ -1223,12 +1238,13 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         runs = split_all(ps, tin, params, max(2 * band, float(cfg["split_depth"])), fixed=near,
                          min_len=float(cfg["min_piece"]) * params.w, graph_band=band, stash=stash)
         nT = len(runs)
+        own_sp: dict = {}
         if "pieces" in stash:
             allp = stash["pieces"]
-            src_e, dst_e, conflicts, wts = constraint_edges(allp, params, band, nT, pre=stash)
+            src_e, dst_e, conflicts, wts = constraint_edges(allp, params, band, nT, pre=stash, own_out=own_sp)
         else:
             allp, _ = _pieces(ps, runs + _whole(ps, near))
-            src_e, dst_e, conflicts, wts = constraint_edges(allp, params, band, nT)
+            src_e, dst_e, conflicts, wts = constraint_edges(allp, params, band, nT, own_out=own_sp)
         pieces = _head(allp, nT)
         # Untouched paths print as the slicer put them; a touched piece lower than one of them
         # goes before them all (with everything it waits on), the rest after.
@@ -1237,7 +1253,8 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         src_e, dst_e, wts = src_e[inner], dst_e[inner], wts[inner]
         parent = np.asarray([r[0] for r in runs], np.int64)
         def height(pieces=pieces):
-            return np.array([pieces.xyz[pieces.path(j), 2].mean() for j in range(len(pieces))])
+            cnt = np.diff(pieces.off)
+            return np.add.reduceat(pieces.xyz[:, 2], pieces.off[:-1]) / np.maximum(cnt, 1)
         src_e, dst_e, released = break_cycles(len(pieces), src_e, dst_e, height, wts)
         early = _close_early(early, src_e, dst_e)
         sp = Split(parent, pieces.off[:-1], pieces.off[1:] - 1, ())
@@ -1252,7 +1269,7 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
                             for p in sp.parent.tolist()], bool)
         # The search may turn a piece round only where that does not make it plough itself.
         if can_rev.any():
-            f_sp, b_sp = self_plough(pieces, np.nonzero(can_rev)[0], params, band)
+            f_sp, b_sp = (x[:nT] for x in own_sp["self"])
             can_rev &= b_sp <= f_sp + 1e-9
         made0 = np.vstack([first_v[un], last_v[un]]) if len(un) else np.zeros((0, 2))
         # The early group starts where the block's first extrusion would.

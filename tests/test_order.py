@@ -748,6 +748,34 @@ def test_the_graph_from_the_splits_stash_is_the_graph_from_scratch(seed, n_paths
         _same_pathset(order._head(allp, nT), order._pieces(ps, runs)[0])
 
 
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 10_000), st.integers(2, 8), st.integers(0, 3), st.floats(0.0, 0.45))
+def test_the_graphs_own_pairs_give_what_self_plough_gives(seed, n_paths, n_fixed, span):
+    """The graph, asked for the pieces' pairs with themselves, sums them as self_plough does
+    from its own pairing: the same numbers for every touched piece, with the split's stash or
+    without, and the edges are those made without asking."""
+    params = Params()
+    ps = random_pathset(seed, n_paths, span)
+    fixed = np.arange(max(0, n_paths - n_fixed), n_paths)
+    ps.xyz[np.repeat(np.arange(n_paths), np.diff(ps.off)) >= n_paths - len(fixed), 2] = ps.z
+    touched = np.arange(n_paths - len(fixed))
+    band = 0.01
+    stash: dict = {}
+    runs = order.split_all(ps, touched, params, 2 * band, fixed=fixed, graph_band=band, stash=stash)
+    nT = len(runs)
+    allp, _ = order._pieces(ps, runs + order._whole(ps, fixed))
+    want_f, want_b = order.self_plough(allp, np.arange(nT), params, band)
+    for pre in ([stash] if "pieces" in stash else []) + [None]:
+        own: dict = {}
+        got = order.constraint_edges(stash["pieces"] if pre else allp, params, band, nT, pre=pre, own_out=own)
+        plain = order.constraint_edges(allp, params, band, nT)
+        assert got[2] == plain[2]
+        for a, b in zip((got[0], got[1], got[3]), (plain[0], plain[1], plain[3])):
+            assert np.array_equal(a, b)
+        f, b = own["self"]
+        assert np.array_equal(f[:nT], want_f[:nT]) and np.array_equal(b[:nT], want_b[:nT])
+
+
 def _spaced_numpy(cs, a, b, arc, min_len):
     """order._spaced as it was, with numpy arithmetic per value (the reference): clusters of
     cuts within min_len of their first, the middle one of each kept if both sides stay long."""
