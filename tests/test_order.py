@@ -4,7 +4,6 @@ field instead of a mesh) for the corner cases; hypothesis for the graph properti
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sublayer.core import antialias, emit, interference, layers as layers_mod, lift, order, pipeline
+from sublayer.core import antialias, emit, interference, layers as layers_mod, lift, order, pipeline, seams
 from sublayer.core import mesh as mesh_mod
 from sublayer.core.antialias import Params
 from sublayer.core.config import defaults
@@ -236,7 +235,7 @@ def test_search_orders_every_node_once_respecting_the_graph(g):
     if not order.sccs(n, src, dst):
         assert released == 0 and len(kept) == len(set(edges))
     assert not order.sccs(n, s2, d2)
-    res = order.search(first, last, rev, cost, s2, d2, np.zeros(2), np.zeros((0, 2)), 4.0, 0.05,
+    res = seams.search(first, last, rev, cost, s2, d2, np.zeros(2), np.zeros((0, 2)), 4.0, 0.05,
                        max_expansions=200)
     nodes = [j for j, _ in res.order]
     assert sorted(nodes) == list(range(n))                       # none lost, none twice
@@ -300,7 +299,7 @@ def test_the_searchs_greedy_start_is_the_step_by_step_one(g, on_grid, doubled):
     first, last, rev, cost, s2, d2, made0 = _search_case(g, on_grid)
     if doubled and len(s2):
         s2, d2 = np.concatenate([s2, s2[:1]]), np.concatenate([d2, d2[:1]])
-    res = order.search(first, last, rev, cost, s2, d2, np.zeros(2), made0, 4.0, 1e9, max_expansions=50)
+    res = seams.search(first, last, rev, cost, s2, d2, np.zeros(2), made0, 4.0, 1e9, max_expansions=50)
     want_cost, want_order = _reference_greedy(first, last, rev, cost, s2, d2, np.zeros(2), made0, 4.0)
     assert res.greedy_order == want_order
     assert res.greedy_cost == pytest.approx(want_cost)
@@ -308,7 +307,7 @@ def test_the_searchs_greedy_start_is_the_step_by_step_one(g, on_grid, doubled):
 
 def _reference_search(first, last, rev, cost, src, dst, start, made0, D, max_expansions, branch=3):
     """The branch and bound recomputing its state from the sequence at every step (no
-    incremental bookkeeping): what order.search must find, expansion for expansion."""
+    incremental bookkeeping): what seams.search must find, expansion for expansion."""
     n = len(first)
     entry = lambda j, o: last[j] if o else first[j]
     leave = lambda j, o: first[j] if o else last[j]
@@ -399,7 +398,7 @@ def test_the_search_is_the_plain_branch_and_bound(g, on_grid, max_exp):
     same result, expansion for expansion, as a branch and bound recomputing everything at
     every step."""
     first, last, rev, cost, s2, d2, made0 = _search_case(g, on_grid)
-    res = order.search(first, last, rev, cost, s2, d2, np.zeros(2), made0, 4.0, 1e9, max_expansions=max_exp)
+    res = seams.search(first, last, rev, cost, s2, d2, np.zeros(2), made0, 4.0, 1e9, max_expansions=max_exp)
     want_cost, want_order, want_exp = _reference_search(first, last, rev, cost, s2, d2, np.zeros(2), made0, 4.0,
                                                         max_exp)
     assert res.order == want_order and res.expansions == want_exp
@@ -413,10 +412,10 @@ def test_search_stops_on_its_budget_with_a_fake_clock():
     cost = rng.uniform(1, 2, (n, 2))
     ticks = iter(range(10 ** 6))
     clock = lambda: float(next(ticks))            # one "second" per reading
-    res = order.search(first, last, np.ones(n, bool), cost, np.zeros(0, np.int64), np.zeros(0, np.int64),
+    res = seams.search(first, last, np.ones(n, bool), cost, np.zeros(0, np.int64), np.zeros(0, np.int64),
                        np.zeros(2), np.zeros((0, 2)), 3.2, 0.5, clock=clock)
     assert not res.complete and res.expansions <= 32
-    res2 = order.search(first, last, np.ones(n, bool), cost, np.zeros(0, np.int64), np.zeros(0, np.int64),
+    res2 = seams.search(first, last, np.ones(n, bool), cost, np.zeros(0, np.int64), np.zeros(0, np.int64),
                         np.zeros(2), np.zeros((0, 2)), 3.2, 1e9, max_expansions=500)
     assert res2.expansions <= 501 and res2.cost <= res2.greedy_cost
 
@@ -425,7 +424,7 @@ def test_search_finds_the_zero_seam_chain():
     # Four paths that chain end to start when taken in the order 2, 0, 3, 1.
     first = np.array([[10.0, 0], [30, 0], [0, 0], [20, 0]])
     last = np.array([[19.0, 0], [40, 0], [9, 0], [29, 0]])
-    res = order.search(first, last, np.zeros(4, bool), np.ones((4, 2)), np.zeros(0, np.int64),
+    res = seams.search(first, last, np.zeros(4, bool), np.ones((4, 2)), np.zeros(0, np.int64),
                        np.zeros(0, np.int64), np.array([0.0, 0.0]), np.zeros((0, 2)), 3.2, 1.0)
     assert [j for j, _ in res.order] == [2, 0, 3, 1] and res.cost == 0.0
 
@@ -437,7 +436,7 @@ def test_contour_angle_is_small_in_concave_corners():
     ps = antialias.PathSet(0.0, 0.6, np.zeros(1, np.int64), np.ones(1, np.int64), np.array([0, len(loop)]),
                            xyz, np.zeros(len(loop)), np.zeros(len(loop)), np.zeros(len(loop)),
                            np.ones(1, bool), ["external perimeter"])
-    th = order.contour_theta(ps, np.array([[5, 5], [10, 0], [5, 0], [3, 3]], float), 0.8)
+    th = seams.contour_theta(ps, np.array([[5, 5], [10, 0], [5, 0], [3, 3]], float), 0.8)
     assert th[0] == pytest.approx(math.pi / 2, abs=0.05)     # concave
     assert th[1] == pytest.approx(3 * math.pi / 2, abs=0.05)  # convex
     assert th[2] == pytest.approx(math.pi, abs=0.05)          # straight edge
@@ -548,7 +547,7 @@ def _seams_by_loop(starts, ends, cost_at, start_xy, D):
 def test_seam_count_is_the_step_by_step_count(paths, D):
     """The vectorised seam count equals walking the order one path at a time."""
     a = np.asarray(paths, float).reshape(-1, 5)
-    got = order.seam_count(a[:, :2], a[:, 2:4], a[:, 4], np.zeros(2), D)
+    got = seams.seam_count(a[:, :2], a[:, 2:4], a[:, 4], np.zeros(2), D)
     want = _seams_by_loop(a[:, :2], a[:, 2:4], a[:, 4], np.zeros(2), D)
     assert got[0] == want[0] and got[1] == pytest.approx(want[1])
 
@@ -561,7 +560,7 @@ def test_first_by_is_lexsorts_head(rows, limit):
     a = np.asarray(rows, float)
     c, d, nodes = a[:, 0] / 2, a[:, 1] / 3, a[:, 2].astype(np.int64)
     want = np.lexsort((nodes, d, c))[:limit]
-    assert order._first_by(c, d, nodes, limit).tolist() == want.tolist()
+    assert seams._first_by(c, d, nodes, limit).tolist() == want.tolist()
 
 
 @pytest.mark.parametrize("name", list(SHAPES))
@@ -837,8 +836,8 @@ def test_break_cycles_takes_its_heights_lazily(g, seed):
 def test_seam_count_does_not_depend_on_the_gap_costs(paths, D):
     """order_layer keeps only the count of seams (before, greedy, after) and gives no costs."""
     a = np.asarray(paths, float).reshape(-1, 5)
-    n_cost, _ = order.seam_count(a[:, :2], a[:, 2:4], a[:, 4], np.zeros(2), D)
-    n_zero, _ = order.seam_count(a[:, :2], a[:, 2:4], np.zeros(len(a)), np.zeros(2), D)
+    n_cost, _ = seams.seam_count(a[:, :2], a[:, 2:4], a[:, 4], np.zeros(2), D)
+    n_zero, _ = seams.seam_count(a[:, :2], a[:, 2:4], np.zeros(len(a)), np.zeros(2), D)
     assert n_cost == n_zero
 
 
@@ -891,7 +890,7 @@ def test_model_sides_is_the_rolled_even_odd_rule(sizes, seed):
     of its longest edge counted against every edge of every loop, one by one."""
     rng = np.random.default_rng(seed)
     loops = [rng.uniform(-5, 5, (n, 2)) for n in sizes]
-    got = order._model_sides(loops, loops)
+    got = seams._model_sides(loops, loops)
     edges = [(l[i], np.roll(l, -1, axis=0)[i]) for l in loops for i in range(len(l))]
     for pts, side in zip(loops, got):
         seg = np.roll(pts, -1, axis=0) - pts
