@@ -205,10 +205,14 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
             if batch and whole is not None and len(ei) <= lookback and btop.min() > q[:, 2].max() + tol:
                 last = np.minimum(np.arange(0, n, chunk) + chunk, n) - 1
                 hi_k = np.searchsorted(ei, line_of[last])
+                # A pair counts only on a bead printed before its sample, and local_nearest looks
+                # at the next bead along: the first bead at or after the sample is the last one
+                # wanted (no later pair decides a verdict that counts), within the chunk's beads.
+                below = np.minimum(np.searchsorted(ei, line_of) + 1, np.repeat(hi_k, chunk)[:n])
                 qi, si, d, ts = whole.closest(q[:, :2], (tau + w) / 2.0 + rise * cot + 1e-6,
-                                              level=(q_low, bead_lo, bead_hi, floor - 1e-9) if level_on else None)
-                ok = si < hi_k[qi // chunk]
-                yield 0, n, qi[ok], si[ok], d[ok], ts[ok]
+                                              level=(q_low, bead_lo, bead_hi, floor - 1e-9) if level_on else None,
+                                              below=below)
+                yield 0, n, qi, si, d, ts
                 return
             for c_start in range(0, n, chunk):
                 c0, c1 = c_start, min(len(q), c_start + chunk)

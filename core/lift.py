@@ -14,6 +14,7 @@ import numpy as np
 from .antialias import Params, PathSet
 from .gcode import ARC, MOVE, Program
 from .interference import check_moves, eps, surface_height
+from .spatial import stable_order
 
 # The replay is held to the tolerance less this margin (mm), and a lifted vertex ends a little
 # below that again: the file's 3-decimal XYZ never tips a pair over the tolerance.
@@ -192,7 +193,7 @@ def _settle(program: Program, items: list, paths: PathSet, params: Params, tol: 
     # Pairs by the vertices their bead depends on, for the worklist below.
     pair_of_v = np.concatenate([np.nonzero(~src_b)[0]] * 2)
     v_of = np.concatenate([vb0[~src_b], vb1[~src_b]])
-    o = np.argsort(v_of, kind="stable")
+    o = stable_order(v_of, len(z))
     pair_of_v, v_start = pair_of_v[o], np.searchsorted(v_of[o], np.arange(len(z) + 1))
     active = np.nonzero(fix)[0]
     for _ in range(iterations):

@@ -13,6 +13,17 @@ _DX = np.repeat(np.arange(-1, 2), 3)
 _DY = np.tile(np.arange(-1, 2), 3)
 
 
+def stable_order(key: np.ndarray, n: int) -> np.ndarray:
+    """np.argsort(key, kind="stable") for integers in [0, n): on 16-bit keys numpy sorts by
+    radix, several times faster than its merge sort on int64 (two passes below 2**32)."""
+    if n <= 1 << 16:
+        return np.argsort(key.astype(np.uint16), kind="stable")
+    if n <= 1 << 32:
+        o = np.argsort((key & 0xFFFF).astype(np.uint16), kind="stable")
+        return o[np.argsort((key[o] >> 16).astype(np.uint16), kind="stable")]
+    return np.argsort(key, kind="stable")
+
+
 class PointGrid:
     def __init__(self, xy: np.ndarray, values: np.ndarray, radius: float) -> None:
         self.radius = float(radius)
@@ -29,7 +40,7 @@ class PointGrid:
         ij = np.floor((self.xy - self.origin) / self.cell).astype(np.int64)
         self.shape = (int(ij[:, 0].max()) + 2, int(ij[:, 1].max()) + 2)
         key = ij[:, 0] * self.shape[1] + ij[:, 1]
-        self.order = np.argsort(key, kind="stable")
+        self.order = stable_order(key, self.shape[0] * self.shape[1])
         counts = np.bincount(key, minlength=self.shape[0] * self.shape[1])
         self.starts = np.concatenate([[0], np.cumsum(counts)])
 
@@ -147,7 +158,7 @@ class SegmentGrid:
         k = np.repeat(col * ny + j0, nrow) + _runs(nrow)
         seg = np.repeat(s, nrow)
         # Stable: within a cell, segments stay in ascending order.
-        o = np.argsort(k, kind="stable")
+        o = stable_order(k, nx * ny)
         self.seg = seg[o]
         self.starts = np.concatenate([[0], np.cumsum(np.bincount(k, minlength=nx * ny))])
 
@@ -173,9 +184,10 @@ class SegmentGrid:
         out[ok] = np.maximum(hi_c[key] - zo, zo - lo_c[key])
         return out
 
-    def candidates(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def candidates(self, q: np.ndarray, below: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(query index, segment index) of every segment registered in each query's cell:
-        a superset of the pairs within the radius, each once, sorted by query then segment."""
+        a superset of the pairs within the radius, each once, sorted by query then segment.
+        below (one integer per query): only the segments numbered below it."""
         q = np.asarray(q, float).reshape(-1, 2)
         if len(self.seg) == 0 or len(q) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
@@ -184,7 +196,14 @@ class SegmentGrid:
         qidx = np.nonzero(ok)[0]
         key = ij[qidx, 0] * self.shape[1] + ij[qidx, 1]
         lo = self.starts[key]
-        cnt = self.starts[key + 1] - lo
+        if below is None:
+            cnt = self.starts[key + 1] - lo
+        else:
+            # A cell's segments are ascending, so (cell, segment) keys are sorted over the whole
+            # registry: one search finds where each query's own cell passes its bound.
+            S = len(self.a)
+            b = np.minimum(np.maximum(np.asarray(below, np.int64)[qidx], 0), S)
+            cnt = np.searchsorted(self._keys(), key * S + b) - lo
         qi = np.repeat(qidx, cnt)
         si = self.seg[np.repeat(lo - np.cumsum(cnt) + cnt, cnt) + np.arange(int(cnt.sum()))]
         return qi, si
@@ -192,8 +211,8 @@ class SegmentGrid:
     def closest(self, q: np.ndarray, radius: float | None = None,
                 skip: tuple[np.ndarray, np.ndarray] | None = None, segs: np.ndarray | None = None,
                 only: tuple[np.ndarray, np.ndarray] | None = None,
-                level: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                level: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None,
+                below: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Every (query, segment) pair whose XY distance is <= radius (<= the grid's): query
         index, segment index, distance and the parameter t in [0, 1] of the segment's closest
         point, sorted by query then segment. skip = (key per query, key per segment): pairs
@@ -201,10 +220,11 @@ class SegmentGrid:
         (a mask over the segments) limits the pairs to those segments; only = (key per query,
         key per segment) keeps the pairs whose keys are equal; level = (height per query, lowest
         and highest height per segment, h): pairs whose segment's heights all lie within h of the
-        query's are left out (they are not wanted: see order.interference_pairs)."""
+        query's are left out (they are not wanted: see order.interference_pairs); below (one
+        integer per query): only the segments numbered below it (see candidates)."""
         r = self.radius if radius is None else float(radius)
         q = np.asarray(q, float).reshape(-1, 2)
-        qi, si = self.candidates(q)
+        qi, si = self.candidates(q, below)
         if skip is not None and len(qi):
             want = np.asarray(skip[0])[qi] != np.asarray(skip[1])[si]
             qi, si = qi[want], si[want]
@@ -248,6 +268,13 @@ class SegmentGrid:
         np.sqrt(d, out=d)
         ok = d <= r
         return qi[ok], si[ok], d[ok], t[ok]
+
+    def _keys(self) -> np.ndarray:
+        """cell * S + segment of every registration, ascending (made on first use)."""
+        if getattr(self, "_ck", None) is None:
+            n = self.starts[1:] - self.starts[:-1]
+            self._ck = np.repeat(np.arange(len(n), dtype=np.int64) * len(self.a), n) + self.seg
+        return self._ck
 
     def _flat(self) -> tuple:
         if getattr(self, "_cols", None) is None:

@@ -1,0 +1,98 @@
+"""core.lift and the fast paths under it (spatial, interference): each faster computation
+against the one it replaced, on random input and on the lift's own layers of a fixture."""
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from sublayer.core import lift, pipeline
+from sublayer.core.interference import check_moves
+from sublayer.core.spatial import SegmentGrid, stable_order
+
+ROOT = Path(__file__).resolve().parent.parent
+GCODE = ROOT / "fixtures" / "gcode"
+MESHES = ROOT / "fixtures" / "meshes"
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.integers(0, 70000), max_size=300), st.sampled_from([2, 300, 1 << 16, 70001, 1 << 20]))
+def test_stable_order_is_argsorts_stable_order(xs, n):
+    """The radix order (one or two 16-bit passes) is numpy's stable argsort, ties included."""
+    key = np.asarray(xs, np.int64) % n
+    assert stable_order(key, n).tolist() == np.argsort(key, kind="stable").tolist()
+
+
+coord = st.floats(-5, 5, allow_nan=False, width=32)
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.tuples(coord, coord), min_size=2, max_size=25), st.lists(st.tuples(coord, coord), min_size=1, max_size=25),
+       st.floats(0.1, 3), st.data())
+def test_closest_below_is_the_pairs_filtered(verts, pts, r, data):
+    """closest(below=b) gives exactly the pairs of closest() whose segment is numbered below
+    the query's bound, in the same order, with the same distances and parameters."""
+    v = np.asarray(verts, float)
+    a, b = v[:-1], v[1:]
+    q = np.asarray(pts, float)
+    bound = np.asarray(data.draw(st.lists(st.integers(-2, len(a) + 2), min_size=len(q), max_size=len(q))), np.int64)
+    g = SegmentGrid(a, b, r)
+    qi, si, d, t = g.closest(q)
+    keep = si < bound[qi]
+    got = g.closest(q, below=bound)
+    for x, y in zip(got, (qi[keep], si[keep], d[keep], t[keep])):
+        assert np.array_equal(x, y)
+    # Alongside the other filters, and after the grid's keys were made once.
+    lv = (np.zeros(len(q)), np.full(len(a), -np.inf), np.arange(len(a)) * 0.1, 0.25)
+    qi, si, d, t = g.closest(q, level=lv)
+    keep = si < bound[qi]
+    got = g.closest(q, level=lv, below=bound)
+    for x, y in zip(got, (qi[keep], si[keep], d[keep], t[keep])):
+        assert np.array_equal(x, y)
+
+
+@pytest.fixture(scope="module")
+def layers(tmp_path_factory):
+    """The lift's inputs on every layer of the dome and the roof as the ordering reaches it."""
+    got = []
+    real = lift.lift_ploughs
+
+    def record(program, items, paths, params, tol, *args, **kwargs):
+        got.append((program, list(items), copy.deepcopy(paths), params, tol))
+        return real(program, items, paths, params, tol, *args, **kwargs)
+
+    out = tmp_path_factory.mktemp("lift") / "out.gcode"
+    lift.lift_ploughs = record
+    try:
+        for g, m in (("dome_h0.6_prusa_rel.gcode", "dome.stl"), ("roof_h0.6_prusa_rel.gcode", "roof.stl")):
+            pipeline.process_file(str(GCODE / g), str(MESHES / m), str(out), reorder=True, check=False)
+    finally:
+        lift.lift_ploughs = real
+    assert len(got) > 5
+    return got
+
+
+def test_the_settles_pairs_are_the_chunked_replays(layers):
+    """The settle's one batch over the layer (grid bound to earlier beads, level filter on the
+    fixed ones) gives the very pairs, parameters and order of the chunk-by-chunk replay."""
+    compared = 0
+    for program, items, paths, params, tol in layers:
+        p0, p1, ext, trav, vtx = lift.layer_moves(program, items, paths)
+        if not ext.any() or not (vtx >= 0).any():
+            continue
+        query = np.arange(len(vtx)) >= int(np.argmax(vtx >= 0))
+        got = []
+        for batch in (True, False):
+            lin: list = []
+            check_moves(p0, p1, ext, trav, params.w, params.tau, params.alpha_deg, -1.0, drags=False, linear=lin,
+                        query=query, rise=0.3, fixed=vtx < 0, floor=tol - 0.003, batch=batch)
+            got.append([np.concatenate(x) for x in zip(*lin)] if lin else [])
+        assert len(got[0]) == len(got[1])
+        for a, b in zip(*got):
+            assert np.array_equal(a, b)
+        compared += len(got[0][0]) if got[0] else 0
+    assert compared > 100
