@@ -169,10 +169,8 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
     own_window = eps(w, tau, alpha_deg, 0.0)
     cot = 1.0 / math.tan(math.radians(alpha_deg))
     qe = ei if query is None else ei[np.asarray(query, bool)[ei]]
-    # With the reach fixed, one grid over every bead serves all the chunks.
-    whole = None if rise is None else SegmentGrid(p0[ei, :2], p1[ei, :2], (tau + w) / 2.0 + rise * cot + 1e-6)
-    bead_hi = None
-    if whole is not None and fixed is not None:
+    bead_hi = use = None
+    if rise is not None and fixed is not None:
         # A fixed bead whose strand neighbours are fixed too: leaving its pairs out changes the
         # local-nearest verdict only of its neighbours' pairs at the shared end (fixed beads, no
         # higher there), never of a pair on a bead that can move.
@@ -180,6 +178,13 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
         pure = fx & ((prev_seg < 0) | fx[np.maximum(prev_seg, 0)]) & ((next_seg < 0) | fx[np.maximum(next_seg, 0)])
         bead_hi = np.where(pure, btop, np.inf)
         bead_lo = np.full(len(ei), np.inf)          # one-sided: only how far the bead is above
+        if len(qe):
+            # Such a bead no higher than that over the lowest tip has no pair with any sample:
+            # it need not be in the grid at all.
+            use = bead_hi - np.minimum(p0[qe, 2], p1[qe, 2]).min() > floor - 1e-9
+    # With the reach fixed, one grid over every bead serves all the chunks.
+    whole = None if rise is None else SegmentGrid(p0[ei, :2], p1[ei, :2], (tau + w) / 2.0 + rise * cot + 1e-6,
+                                                  use=use)
     passes = (("ext", qe), ("travel", np.nonzero(trav)[0])) if drags else (("ext", qe),)
     for name, rows in passes:
         key = "ploughs" if name == "ext" else "drags"

@@ -111,27 +111,31 @@ class SegmentGrid:
     """
 
     def __init__(self, a: np.ndarray, b: np.ndarray, radius: float, cell: float | None = None,
-                 max_cells: int = 1 << 22) -> None:
+                 max_cells: int = 1 << 22, use: np.ndarray | None = None) -> None:
+        """use (a mask over the segments): only these are registered (the others are never
+        paired), numbered as among all."""
         self.a = np.asarray(a, float).reshape(-1, 2)
         self.b = np.asarray(b, float).reshape(-1, 2)
         self.radius = float(radius)
         # Registered a hair wider than the radius: a pair at exactly r is never lost to rounding.
         r = self.radius * (1 + 1e-9) + 1e-12
-        S = len(self.a)
+        ids = None if use is None else np.nonzero(use)[0]
+        ra, rb = (self.a, self.b) if ids is None else (self.a[ids], self.b[ids])
+        S = len(ra)
         c = max(float(cell) if cell else 0.75 * r, 1e-6)
         if S == 0:
             self.cell, self.origin, self.shape = c, np.zeros(2), (1, 1)
             self.seg, self.starts = np.zeros(0, np.int64), np.zeros(2, np.int64)
             return
-        lo = np.minimum(self.a, self.b).min(axis=0) - r
-        hi = np.maximum(self.a, self.b).max(axis=0) + r
+        lo = np.minimum(ra, rb).min(axis=0) - r
+        hi = np.maximum(ra, rb).max(axis=0) + r
         ext = hi - lo
         # A huge, sparse extent (a few far segments) must not make a huge grid.
         c = max(c, float(np.sqrt(ext[0] * ext[1] / max_cells)))
         self.cell, self.origin = c, lo
         nx, ny = int(ext[0] // c) + 1, int(ext[1] // c) + 1
         self.shape = (nx, ny)
-        ax, ay, bx, by = self.a[:, 0], self.a[:, 1], self.b[:, 0], self.b[:, 1]
+        ax, ay, bx, by = ra[:, 0], ra[:, 1], rb[:, 0], rb[:, 1]
         i0 = np.floor((np.minimum(ax, bx) - r - lo[0]) / c).astype(np.int64)
         i1 = np.floor((np.maximum(ax, bx) + r - lo[0]) / c).astype(np.int64)
         # (np.minimum/np.maximum: np.clip's own overhead is most of its cost on these sizes.)
@@ -159,7 +163,8 @@ class SegmentGrid:
         seg = np.repeat(s, nrow)
         # Stable: within a cell, segments stay in ascending order.
         o = stable_order(k, nx * ny)
-        self.seg = seg[o]
+        # (ids ascending: a cell's segments stay in ascending order.)
+        self.seg = seg[o] if ids is None else ids[seg[o]]
         self.starts = np.concatenate([[0], np.cumsum(np.bincount(k, minlength=nx * ny))])
 
     def reach_heights(self, q: np.ndarray, zq: np.ndarray, za: np.ndarray, zb: np.ndarray) -> np.ndarray:

@@ -33,9 +33,10 @@ coord = st.floats(-5, 5, allow_nan=False, width=32)
 @settings(max_examples=80, deadline=None)
 @given(st.lists(st.tuples(coord, coord), min_size=2, max_size=25), st.lists(st.tuples(coord, coord), min_size=1, max_size=25),
        st.floats(0.1, 3), st.data())
-def test_closest_below_is_the_pairs_filtered(verts, pts, r, data):
+def test_closest_below_and_use_are_the_pairs_filtered(verts, pts, r, data):
     """closest(below=b) gives exactly the pairs of closest() whose segment is numbered below
-    the query's bound, in the same order, with the same distances and parameters."""
+    the query's bound, in the same order, with the same distances and parameters; a grid of
+    the segments in `use` gives the pairs of those."""
     v = np.asarray(verts, float)
     a, b = v[:-1], v[1:]
     q = np.asarray(pts, float)
@@ -51,6 +52,13 @@ def test_closest_below_is_the_pairs_filtered(verts, pts, r, data):
     qi, si, d, t = g.closest(q, level=lv)
     keep = si < bound[qi]
     got = g.closest(q, level=lv, below=bound)
+    for x, y in zip(got, (qi[keep], si[keep], d[keep], t[keep])):
+        assert np.array_equal(x, y)
+    # A grid of some segments only: the pairs of those, numbered as among all.
+    use = np.asarray(data.draw(st.lists(st.booleans(), min_size=len(a), max_size=len(a))), bool)
+    qi, si, d, t = g.closest(q, below=bound)
+    keep = use[si]
+    got = SegmentGrid(a, b, r, use=use).closest(q, below=bound)
     for x, y in zip(got, (qi[keep], si[keep], d[keep], t[keep])):
         assert np.array_equal(x, y)
 
@@ -96,3 +104,36 @@ def test_the_settles_pairs_are_the_chunked_replays(layers):
             assert np.array_equal(a, b)
         compared += len(got[0][0]) if got[0] else 0
     assert compared > 100
+
+
+def test_the_settles_grid_of_some_beads_gives_the_pairs_of_all(layers, monkeypatch):
+    """The settle's grid leaves out fixed beads too low over every tip to pair: its pairs are
+    those of a grid over every bead (the computation it replaced)."""
+    from sublayer.core import interference, spatial
+
+    def settle_pairs():
+        out = []
+        for program, items, paths, params, tol in layers:
+            p0, p1, ext, trav, vtx = lift.layer_moves(program, items, paths)
+            if not (vtx >= 0).any():
+                continue
+            lin: list = []
+            check_moves(p0, p1, ext, trav, params.w, params.tau, params.alpha_deg, -1.0, drags=False, linear=lin,
+                        query=np.arange(len(vtx)) >= int(np.argmax(vtx >= 0)), rise=0.3, fixed=vtx < 0,
+                        floor=tol - 0.003)
+            out.append([np.concatenate(x) for x in zip(*lin)] if lin else [])
+        return out
+
+    fast = settle_pairs()
+
+    class EveryBead(spatial.SegmentGrid):
+        def __init__(self, a, b, radius, cell=None, max_cells=1 << 22, use=None):
+            super().__init__(a, b, radius, cell, max_cells)
+
+    monkeypatch.setattr(interference, "SegmentGrid", EveryBead)
+    slow = settle_pairs()
+    assert len(fast) == len(slow) and sum(len(x[0]) for x in fast if x) > 100
+    for f, s in zip(fast, slow):
+        assert len(f) == len(s)
+        for a, b in zip(f, s):
+            assert np.array_equal(a, b)
