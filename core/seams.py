@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import time
+from bisect import bisect_left, bisect_right, insort
 from dataclasses import dataclass
 from typing import Callable
 
@@ -20,6 +21,10 @@ from .antialias import PathSet
 from .spatial import PointGrid
 
 _CONTOUR = ("external perimeter", "wall-outer", "outer wall")
+# The search's sizes: up to _WHOLE_ROW endpoints its distances are whole rows, kept (see
+# search); up to _BRUTE query x point pairs, pairs are found by brute force (see _pairs).
+_WHOLE_ROW = 128
+_BRUTE = 128 * 128
 
 
 # ---- seams ---------------------------------------------------------------------------------
@@ -225,6 +230,22 @@ def _first_by(c: np.ndarray, d: np.ndarray, nodes: np.ndarray, limit: int) -> np
     return idx[np.lexsort((nodes[idx], d[idx], c[idx]))[:limit]]
 
 
+def _pairs(q: np.ndarray, p: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The (query, point) pairs within r, sorted by query, with |q - p|^2 of each: the pairs
+    PointGrid(p, _, r).pairs(q) finds, in the same arithmetic. For a few points by brute
+    force, without the grid's two dozen numpy calls."""
+    if len(q) * len(p) > _BRUTE:
+        qi, pi = PointGrid(p, np.zeros(len(p)), r).pairs(q)
+        o = np.argsort(qi, kind="stable")
+        qi, pi = qi[o], pi[o]
+        d = q[qi] - p[pi]
+        return qi, pi, np.einsum("ij,ij->i", d, d)
+    d = q[:, None, :] - p[None, :, :]
+    sq = np.einsum("ijk,ijk->ij", d, d)
+    qi, pi = np.nonzero(sq <= r * r)
+    return qi, pi, sq[qi, pi]
+
+
 def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: np.ndarray,
            src: np.ndarray, dst: np.ndarray, start_xy: np.ndarray, made0: np.ndarray, D: float,
            budget_s: float, clock: Callable[[], float] = time.perf_counter,
@@ -239,149 +260,198 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
         return SearchResult([], 0.0, 0.0, [], 0, True)
     ends = np.empty((2 * n, 2))          # endpoint 2i: first vertex of i, 2i+1: its last
     ends[0::2], ends[1::2] = first, last
+    ex, ey = ends[:, 0].copy(), ends[:, 1].copy()
     allowed = np.ones((n, 2), bool)
     allowed[:, 1] = can_rev
     gc = np.where(allowed, gap_cost, np.inf)
-    grid = PointGrid(ends, np.zeros(2 * n), D)
-    qi, pi = grid.pairs(ends)
-    o = np.argsort(qi, kind="stable")
-    qi, pi = qi[o], pi[o]
-    nb_start = np.searchsorted(qi, np.arange(2 * n + 1))
-    nbrs = [pi[nb_start[k]:nb_start[k + 1]] for k in range(2 * n)]
     d_start = np.hypot(*(ends - start_xy).T)
-    free = np.zeros(2 * n, np.int64)
-    if len(made0):
-        free += (PointGrid(made0, np.zeros(len(made0)), D).max_within(ends, D, default=-1.0) > -0.5)
-    start_nb = np.nonzero(d_start <= D)[0]
-    # Static lower bound: nodes none of whose entries can ever be reached for free.
-    node_of = np.arange(2 * n) // 2
-    other_nb = np.zeros(2 * n, bool)
-    other_nb[qi[node_of[qi] != node_of[pi]]] = True
-    entry_ok = np.column_stack([other_nb[0::2] | (free[0::2] > 0) | (d_start[0::2] <= D),
-                                other_nb[1::2] | (free[1::2] > 0) | (d_start[1::2] <= D)])
-    lonely = ~(entry_ok & allowed).any(axis=1)
-    lonely_cost = np.where(lonely, np.min(gc, axis=1), 0.0)
-    # Matches between different nodes, for the second pruning: a node's endpoints' neighbours
-    # are one run of the pairs (sorted by endpoint), its own endpoints left out.
-    nb_node = node_of[pi]
-    other_pair = nb_node != node_of[qi]
-    nbr_nodes = [[x for x in nb_node[nb_start[2 * i]:nb_start[2 * i + 2]].tolist() if x != i] for i in range(n)]
-    succ_order = np.argsort(src, kind="stable")
-    s_start = np.searchsorted(src[succ_order], np.arange(n + 1)).tolist()
-    d_sorted = dst[succ_order].tolist()
-    succ = [d_sorted[s_start[i]:s_start[i + 1]] for i in range(n)]
-
-    # A node's successors and neighbours are a handful of ints: plain Python updates them
-    # faster than a numpy call each.
-    placed = [False] * n
-    indeg = np.bincount(dst, minlength=n).tolist() if len(dst) else [0] * n
-    # Entry k is node k // 2 in orientation k % 2. Kept up to date by apply/undo, so that a
-    # candidate's cost is one np.where over a row: zok, 0 where the entry may come next (node
-    # available, orientation allowed) else inf; base_g, a gap's cost there (0 where a gap
-    # already is near); bz = base_g + zok.
-    rev_z = np.where(can_rev, 0.0, np.inf).tolist()
-    avail0 = np.asarray(indeg) == 0
-    zok = np.full(2 * n, np.inf)
-    zok[0::2] = np.where(avail0, 0.0, np.inf)
-    zok[1::2] = np.where(avail0, np.asarray(rev_z), np.inf)
-    g_flat = gc.reshape(-1)
-    base_g = np.where(free > 0, 0.0, g_flat)
-    bz = base_g + zok
-    st = {"cur": -1, "cost": 0.0, "seq": [],
-          "lb": float(lonely_cost.sum()), "matches": int(other_pair.sum())}
-    undo_log: list = []
-    lonely_l = lonely_cost.tolist()
-    inf = np.inf
-
-    # Distances from an exit to every entry, made the first time the search stands there and
-    # kept (while the layer is small), with which are within D.
-    rows: dict | None = {} if n <= 512 else None
     close_start = d_start <= D
+    free = np.zeros(2 * n, bool)
+    if len(made0):
+        free[_pairs(ends, np.asarray(made0, float).reshape(-1, 2), D)[0]] = True
+    entry_ok = free | close_start
+    start_nb = np.nonzero(close_start)[0]
+    # A small layer's distances are whole rows (from where the search stands to every entry,
+    # made the first time it stands there: see candidates); a large layer's search walks the
+    # entries within D of where it stands, nearest first, listed here (by np.hypot, as a row
+    # gives it; the pairs are taken a hair wider than D so that none is missed), and measures
+    # others only where costs tie.
+    whole_rows = 2 * n <= _WHOLE_ROW
+    start_close = start_nb.tolist()
+    close_at, close_e = [0] * (2 * n + 1), []
+    if n > 1:
+        qi, pi, sq = _pairs(ends, ends, D if whole_rows else D * (1 + 1e-9))
+        if not whole_rows:
+            o = np.lexsort((start_nb, d_start[start_nb]))
+            start_close = start_nb[o].tolist()
+            dist = np.hypot(ex[pi] - ex[qi], ey[pi] - ey[qi])
+            c = np.nonzero(dist <= D)[0]
+            c = c[np.lexsort((pi[c], dist[c], qi[c]))]
+            close_at = np.searchsorted(qi[c], np.arange(2 * n + 1)).tolist()
+            close_e = pi[c].tolist()
+        # The pairs within D as PointGrid finds them: a gap frees its ends' neighbourhoods;
+        # pairs between different nodes are the matches left to make.
+        nb = sq <= D * D
+        qi, pi = qi[nb], pi[nb]
+        nb_start = np.searchsorted(qi, np.arange(2 * n + 1)).tolist()
+        pi_l = pi.tolist()
+        nbrs = [pi_l[nb_start[k]:nb_start[k + 1]] for k in range(2 * n)]
+        other = (qi >> 1) != (pi >> 1)
+        entry_ok[qi[other]] = True
+        matches = int(other.sum())
+        # Per node, the other nodes it has pairs with and twice how many (what placing it
+        # takes from the matches while they are unplaced).
+        pair_key, pair_count = np.unique((qi[other] >> 1) * n + (pi[other] >> 1), return_counts=True)
+        mate_at = np.searchsorted(pair_key // n, np.arange(n + 1)).tolist()
+        mate_l, twice_l = (pair_key % n).tolist(), (2 * pair_count).tolist()
+        mates = [list(zip(mate_l[mate_at[i]:mate_at[i + 1]], twice_l[mate_at[i]:mate_at[i + 1]])) for i in range(n)]
+    else:
+        nbrs, matches, mates = [[], []], 0, [[]]
+    # Static lower bound: nodes none of whose entries can ever be reached for free.
+    lonely = ~(entry_ok.reshape(n, 2) & allowed).any(axis=1)
+    lonely_cost = np.where(lonely, np.min(gc, axis=1), 0.0)
+    lb = float(lonely_cost.sum())
+    lonely_l = lonely_cost.tolist()
+    start_nb = start_nb.tolist()
+    if len(src):
+        succ_order = np.argsort(src, kind="stable")
+        s_start = np.searchsorted(src[succ_order], np.arange(n + 1)).tolist()
+        d_sorted = dst[succ_order].tolist()
+        succ = [d_sorted[s_start[i]:s_start[i + 1]] for i in range(n)]
+        indeg = np.bincount(dst, minlength=n).tolist()
+    else:
+        succ, indeg = [[]] * n, [0] * n
 
-    def row(cur: int) -> tuple[np.ndarray, np.ndarray]:
-        r = rows.get(cur) if rows is not None else None
-        if r is None:
-            d = np.hypot(ends[:, 0] - ends[cur, 0], ends[:, 1] - ends[cur, 1])
-            r = (d, d <= D)
-            if rows is not None:
-                rows[cur] = r
-        return r
+    # The search's state is Python ints and lists: a step touches a few entries, which plain
+    # Python updates faster than a numpy call would. Entry e is node e >> 1 in orientation
+    # e & 1. is_av[e]: it may come next (node unplaced and free of predecessors, orientation
+    # allowed); av holds those as (base[e], e), sorted; base: a gap's cost at each entry (0
+    # where a gap already is near).
+    n_ent = [1 + int(r) for r in can_rev.tolist()]       # a node's allowed entries: 2j (and 2j+1)
+    base = np.where(free, 0.0, gc.reshape(-1)).tolist()
+    is_av = [False] * (2 * n)
+    for j in range(n):
+        if indeg[j] == 0:
+            for x in range(2 * j, 2 * j + n_ent[j]):
+                is_av[x] = True
+    av = sorted((base[x], x) for x in range(2 * n) if is_av[x])
+    d_start_l = d_start.tolist()
+    inf = math.inf
+    placed = [False] * n
+    seq: list = []
+    undo_log: list = []
+    cur, cost = -1, 0.0
+    rows: dict = {-1: d_start_l}
 
-    def candidates(limit: int):
-        """The first `limit` entries by (cost, distance, node, orientation): what a lexsort of
-        the available entries would put first."""
-        cur = st["cur"]
-        d, close = (d_start, close_start) if cur < 0 else row(cur)
-        if limit == 1:
-            c = np.where(close, zok, bz)
-            i = int(c.argmin())
-            m = c[i]
-            if m < inf:
-                tie = np.nonzero(c == m)[0]
-                if len(tie) > 1:
-                    # argmin: the first of equal distances, the lowest node, forward first.
-                    i = int(tie[np.argmin(d[tie])])
-                return [(float(m), float(d[i]), i >> 1, i & 1)]
-        k = np.nonzero(zok == 0.0)[0]
-        if len(k) == 0:
+    def candidates(limit: int) -> list:
+        """The first `limit` available entries by (cost, distance, node, orientation), as
+        (cost, gap, entry): those within D of where the last path ended (no gap, no cost)
+        nearest first, then the others by the cost of a gap there, distance and entry."""
+        if not av:
             return []
-        ck = np.where(close[k], 0.0, base_g[k])
-        dk = d[k]
-        take = _first_by(ck, dk, k >> 1, limit)
-        return [(c_, d_, e_ >> 1, e_ & 1) for c_, d_, e_ in zip(ck[take].tolist(), dk[take].tolist(), k[take].tolist())]
+        if whole_rows:
+            r = rows.get(cur)
+            if r is None:
+                r = rows[cur] = np.hypot(ex - ex[cur], ey - ey[cur]).tolist()
+            if len(av) == 1:
+                b, e = av[0]
+                return [(b, True, e) if r[e] > D else (0.0, False, e)]
+            keys = [(b, r[e], e) if r[e] > D else (0.0, r[e], e) for b, e in av]
+            if limit == 1:
+                c, d, e = min(keys)
+                return [(c, d > D, e)]
+            keys.sort()
+            return [(c, d > D, e) for c, d, e in keys[:limit]]
+        out = []
+        for e in (start_close if cur < 0 else close_e[close_at[cur]:close_at[cur + 1]]):
+            if is_av[e]:
+                out.append((0.0, False, e))
+                if len(out) == limit:
+                    return out
+        skip = {e for _, _, e in out}
+        i, n_av = 0, len(av)
+        while i < n_av:
+            b = av[i][0]
+            j = bisect_right(av, (b, inf), i)
+            grp = [e for _, e in av[i:j] if e not in skip] if skip else [e for _, e in av[i:j]]
+            if len(grp) > 1:
+                # Tied on cost: the nearest first (distances only where they decide).
+                if cur < 0:
+                    ds = [d_start_l[e] for e in grp]
+                else:
+                    g = np.array(grp)
+                    ds = np.hypot(ex[g] - ex[cur], ey[g] - ey[cur]).tolist()
+                grp = [e for _, e in sorted(zip(ds, grp))]
+            for e in grp:
+                out.append((b, True, e))
+                if len(out) == limit:
+                    return out
+            i = j
+        return out
 
-    def set_zok(e: int, v: float) -> None:
-        zok[e] = v
-        bz[e] = base_g[e] + v
-
-    def apply(c: float, d: float, j: int, ori: int) -> None:
+    def apply(c: float, gap: bool, e: int) -> None:
+        nonlocal cur, cost, lb, matches
+        j = e >> 1
         placed[j] = True
-        set_zok(2 * j, inf)
-        set_zok(2 * j + 1, inf)
+        for x in range(2 * j, 2 * j + n_ent[j]):
+            is_av[x] = False
+            del av[bisect_left(av, (base[x], x))]
         for t in succ[j]:
             indeg[t] -= 1
             if indeg[t] == 0:
-                set_zok(2 * t, 0.0)
-                set_zok(2 * t + 1, rev_z[t])
-        bumped = []
-        cur = st["cur"]
-        if d > D:
-            # A gap made: its ends' neighbourhoods are free from now on (what they were is
-            # kept for the undo, in the order it changed: no count of gaps needed).
-            for b in (nbrs[2 * j + ori], nbrs[cur] if cur >= 0 else start_nb):
-                bumped.append((b, base_g[b], bz[b]))
-                base_g[b] = 0.0
-                bz[b] = zok[b]
+                for x in range(2 * t, 2 * t + n_ent[t]):
+                    is_av[x] = True
+                    insort(av, (base[x], x))
+        bumped = None
+        if gap:
+            # A gap made: its ends' neighbourhoods are free from now on (what changed is kept
+            # for the undo: no count of gaps needed).
+            bumped = []
+            for b in (nbrs[e], nbrs[cur] if cur >= 0 else start_nb):
+                for x in b:
+                    v = base[x]
+                    if v:
+                        bumped.append((x, v))
+                        base[x] = 0.0
+                        if is_av[x]:
+                            del av[bisect_left(av, (v, x))]
+                            insort(av, (0.0, x))
         lost = 0
-        for x in nbr_nodes[j]:
+        for x, m in mates[j]:
             if not placed[x]:
-                lost += 2
+                lost += m
         undo_log.append((j, cur, c, bumped, lost))
-        st["matches"] -= lost
-        st["lb"] -= lonely_l[j]
-        st["cost"] += c
-        st["cur"] = 2 * j + (1 - ori)
-        st["seq"].append((j, bool(ori)))
+        matches -= lost
+        lb -= lonely_l[j]
+        cost += c
+        cur = e ^ 1
+        seq.append((j, bool(e & 1)))
 
     def undo() -> None:
         # apply's steps undone in reverse order.
-        j, cur, c, bumped, lost = undo_log.pop()
-        for b, old_base, old_bz in bumped[::-1]:
-            base_g[b] = old_base
-            bz[b] = old_bz
+        nonlocal cur, cost, lb, matches
+        j, cur_was, c, bumped, lost = undo_log.pop()
+        if bumped:
+            for x, v in bumped:
+                base[x] = v
+                if is_av[x]:
+                    del av[bisect_left(av, (0.0, x))]
+                    insort(av, (v, x))
         for t in succ[j]:
             if indeg[t] == 0:
-                set_zok(2 * t, inf)
-                set_zok(2 * t + 1, inf)
+                for x in range(2 * t, 2 * t + n_ent[t]):
+                    is_av[x] = False
+                    del av[bisect_left(av, (base[x], x))]
             indeg[t] += 1
         placed[j] = False
-        set_zok(2 * j, 0.0)
-        set_zok(2 * j + 1, rev_z[j])
-        st["matches"] += lost
-        st["lb"] += lonely_l[j]
-        st["cost"] -= c
-        st["cur"] = cur
-        st["seq"].pop()
+        for x in range(2 * j, 2 * j + n_ent[j]):
+            is_av[x] = True
+            insort(av, (base[x], x))
+        matches += lost
+        lb += lonely_l[j]
+        cost -= c
+        cur = cur_was
+        seq.pop()
 
     def greedy_finish() -> tuple[float, list]:
         depth = 0
@@ -391,9 +461,9 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
                 break
             apply(*cands[0])
             depth += 1
-        if len(st["seq"]) < n:      # cannot happen with an acyclic graph; never hang or drop
+        if len(seq) < n:      # cannot happen with an acyclic graph; never hang or drop
             raise RuntimeError("order: constraint graph has a cycle after breaking")
-        result = (st["cost"], list(st["seq"]))
+        result = (cost, list(seq))
         for _ in range(depth):
             undo()
         return result
@@ -418,21 +488,21 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
             if stack:
                 undo()
             continue
-        c, d, j, ori = frame[0][frame[1]]
+        c, gap, e = frame[0][frame[1]]
         frame[1] += 1
-        if st["cost"] + c + st["lb"] - lonely_l[j] >= best_cost - 1e-9:
+        if cost + c + lb - lonely_l[e >> 1] >= best_cost - 1e-9:
             continue
-        apply(c, d, j, ori)
-        if len(st["seq"]) == n:
-            if st["cost"] < best_cost - 1e-9:
-                best_cost, best_order = st["cost"], list(st["seq"])
+        apply(c, gap, e)
+        if len(seq) == n:
+            if cost < best_cost - 1e-9:
+                best_cost, best_order = cost, list(seq)
             undo()
             continue
-        if st["matches"] <= 0:
+        if matches <= 0:
             # No exit/entry pair left to match: every further step is a gap; finish greedily.
-            cost, seq = greedy_finish()
-            if cost < best_cost - 1e-9:
-                best_cost, best_order = cost, seq
+            g, s = greedy_finish()
+            if g < best_cost - 1e-9:
+                best_cost, best_order = g, s
             undo()
             continue
         stack.append([candidates(branch), 0])
