@@ -260,26 +260,41 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
         return SearchResult([], 0.0, 0.0, [], 0, True)
     ends = np.empty((2 * n, 2))          # endpoint 2i: first vertex of i, 2i+1: its last
     ends[0::2], ends[1::2] = first, last
-    ex, ey = ends[:, 0].copy(), ends[:, 1].copy()
-    allowed = np.ones((n, 2), bool)
-    allowed[:, 1] = can_rev
-    gc = np.where(allowed, gap_cost, np.inf)
     d_start = np.hypot(*(ends - start_xy).T)
-    close_start = d_start <= D
+    d_start_l = d_start.tolist()
     free = np.zeros(2 * n, bool)
     if len(made0):
         free[_pairs(ends, np.asarray(made0, float).reshape(-1, 2), D)[0]] = True
-    entry_ok = free | close_start
-    start_nb = np.nonzero(close_start)[0]
     # A small layer's distances are whole rows (from where the search stands to every entry,
     # made the first time it stands there: see candidates); a large layer's search walks the
     # entries within D of where it stands, nearest first, listed here (by np.hypot, as a row
     # gives it; the pairs are taken a hair wider than D so that none is missed), and measures
     # others only where costs tie.
     whole_rows = 2 * n <= _WHOLE_ROW
-    start_close = start_nb.tolist()
     close_at, close_e = [0] * (2 * n + 1), []
-    if n > 1:
+    ex = ey = None
+    if n == 1:
+        # One path: no pairs with others, its own never used (placing it ends the search).
+        # The bound and the costs in plain Python: the values the arrays below would give.
+        rev = bool(can_rev[0])
+        free_l = free.tolist()
+        gc_l = [float(gap_cost[0][0]), float(gap_cost[0][1]) if rev else math.inf]
+        lonely_l = [0.0 if any((free_l[e] or d_start_l[e] <= D) and (rev or e == 0) for e in (0, 1))
+                    else min(gc_l)]
+        lb = lonely_l[0]
+        base = [0.0 if free_l[e] else gc_l[e] for e in (0, 1)]
+        start_nb = start_close = [e for e in (0, 1) if d_start_l[e] <= D]
+        nbrs, matches, mates = [[], []], 0, [[]]
+        ent = [(0, 1) if rev else (0,)]
+    else:
+        ex, ey = ends[:, 0].copy(), ends[:, 1].copy()
+        allowed = np.ones((n, 2), bool)
+        allowed[:, 1] = can_rev
+        gc = np.where(allowed, gap_cost, np.inf)
+        close_start = d_start <= D
+        entry_ok = free | close_start
+        start_nb = np.nonzero(close_start)[0]
+        start_close = start_nb.tolist()
         qi, pi, sq = _pairs(ends, ends, D if whole_rows else D * (1 + 1e-9))
         if not whole_rows:
             o = np.lexsort((start_nb, d_start[start_nb]))
@@ -305,14 +320,14 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
         mate_at = np.searchsorted(pair_key // n, np.arange(n + 1)).tolist()
         mate_l, twice_l = (pair_key % n).tolist(), (2 * pair_count).tolist()
         mates = [list(zip(mate_l[mate_at[i]:mate_at[i + 1]], twice_l[mate_at[i]:mate_at[i + 1]])) for i in range(n)]
-    else:
-        nbrs, matches, mates = [[], []], 0, [[]]
-    # Static lower bound: nodes none of whose entries can ever be reached for free.
-    lonely = ~(entry_ok.reshape(n, 2) & allowed).any(axis=1)
-    lonely_cost = np.where(lonely, np.min(gc, axis=1), 0.0)
-    lb = float(lonely_cost.sum())
-    lonely_l = lonely_cost.tolist()
-    start_nb = start_nb.tolist()
+        # Static lower bound: nodes none of whose entries can ever be reached for free.
+        lonely = ~(entry_ok.reshape(n, 2) & allowed).any(axis=1)
+        lonely_cost = np.where(lonely, np.min(gc, axis=1), 0.0)
+        lb = float(lonely_cost.sum())
+        lonely_l = lonely_cost.tolist()
+        start_nb = start_nb.tolist()
+        base = np.where(free, 0.0, gc.reshape(-1)).tolist()
+        ent = [(2 * j, 2 * j + 1) if r else (2 * j,) for j, r in enumerate(can_rev.tolist())]
     if len(src):
         succ_order = np.argsort(src, kind="stable")
         s_start = np.searchsorted(src[succ_order], np.arange(n + 1)).tolist()
@@ -324,18 +339,17 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
 
     # The search's state is Python ints and lists: a step touches a few entries, which plain
     # Python updates faster than a numpy call would. Entry e is node e >> 1 in orientation
-    # e & 1. is_av[e]: it may come next (node unplaced and free of predecessors, orientation
-    # allowed); av holds those as (base[e], e), sorted; base: a gap's cost at each entry (0
-    # where a gap already is near).
-    n_ent = [1 + int(r) for r in can_rev.tolist()]       # a node's allowed entries: 2j (and 2j+1)
-    base = np.where(free, 0.0, gc.reshape(-1)).tolist()
+    # e & 1. base: a gap's cost at each entry (0 where a gap already is near). is_av[e]: it
+    # may come next (node unplaced and free of predecessors, orientation allowed); av holds
+    # those as (key[e], e), sorted: by gap cost on a large layer (see candidates), by entry
+    # alone on a small one, whose candidates read base themselves (a gap made moves nothing).
+    key = base if not whole_rows else [0.0] * (2 * n)
     is_av = [False] * (2 * n)
     for j in range(n):
         if indeg[j] == 0:
-            for x in range(2 * j, 2 * j + n_ent[j]):
+            for x in ent[j]:
                 is_av[x] = True
-    av = sorted((base[x], x) for x in range(2 * n) if is_av[x])
-    d_start_l = d_start.tolist()
+    av = sorted((key[x], x) for x in range(2 * n) if is_av[x])
     inf = math.inf
     placed = [False] * n
     seq: list = []
@@ -354,9 +368,9 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
             if r is None:
                 r = rows[cur] = np.hypot(ex - ex[cur], ey - ey[cur]).tolist()
             if len(av) == 1:
-                b, e = av[0]
-                return [(b, True, e) if r[e] > D else (0.0, False, e)]
-            keys = [(b, r[e], e) if r[e] > D else (0.0, r[e], e) for b, e in av]
+                e = av[0][1]
+                return [(base[e], True, e) if r[e] > D else (0.0, False, e)]
+            keys = [(base[e], r[e], e) if r[e] > D else (0.0, r[e], e) for _, e in av]
             if limit == 1:
                 c, d, e = min(keys)
                 return [(c, d > D, e)]
@@ -393,15 +407,15 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
         nonlocal cur, cost, lb, matches
         j = e >> 1
         placed[j] = True
-        for x in range(2 * j, 2 * j + n_ent[j]):
+        for x in ent[j]:
             is_av[x] = False
-            del av[bisect_left(av, (base[x], x))]
+            del av[bisect_left(av, (key[x], x))]
         for t in succ[j]:
             indeg[t] -= 1
             if indeg[t] == 0:
-                for x in range(2 * t, 2 * t + n_ent[t]):
+                for x in ent[t]:
                     is_av[x] = True
-                    insort(av, (base[x], x))
+                    insort(av, (key[x], x))
         bumped = None
         if gap:
             # A gap made: its ends' neighbourhoods are free from now on (what changed is kept
@@ -413,7 +427,7 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
                     if v:
                         bumped.append((x, v))
                         base[x] = 0.0
-                        if is_av[x]:
+                        if is_av[x] and not whole_rows:
                             del av[bisect_left(av, (v, x))]
                             insort(av, (0.0, x))
         lost = 0
@@ -434,19 +448,19 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
         if bumped:
             for x, v in bumped:
                 base[x] = v
-                if is_av[x]:
+                if is_av[x] and not whole_rows:
                     del av[bisect_left(av, (0.0, x))]
                     insort(av, (v, x))
         for t in succ[j]:
             if indeg[t] == 0:
-                for x in range(2 * t, 2 * t + n_ent[t]):
+                for x in ent[t]:
                     is_av[x] = False
-                    del av[bisect_left(av, (base[x], x))]
+                    del av[bisect_left(av, (key[x], x))]
             indeg[t] += 1
         placed[j] = False
-        for x in range(2 * j, 2 * j + n_ent[j]):
+        for x in ent[j]:
             is_av[x] = True
-            insort(av, (base[x], x))
+            insort(av, (key[x], x))
         matches += lost
         lb += lonely_l[j]
         cost -= c
@@ -473,12 +487,13 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
     t0 = clock()
     expansions = 0
     complete = True
+    most = max_expansions if max_expansions is not None else math.inf
     stack = [[candidates(branch), 0]]
     while stack:
         if best_cost <= 1e-12:
             break
         expansions += 1
-        if (max_expansions is not None and expansions > max_expansions) or \
+        if expansions > most or \
                 (expansions % 16 == 0 and clock() - t0 > budget_s):
             complete = False
             break

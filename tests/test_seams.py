@@ -321,6 +321,13 @@ def test_search_is_the_search_it_replaced_on_small_layers(case):
     _same(*_both(case))
 
 
+@settings(max_examples=150, deadline=None)
+@given(layers(n_max=1))
+def test_search_is_the_search_it_replaced_on_single_paths(case):
+    """One path (most layers' only touched piece): its one or two ways in, without pairs."""
+    _same(*_both(case))
+
+
 @settings(max_examples=25, deadline=None)
 @given(layers(n_min=70, n_max=110))
 def test_search_is_the_search_it_replaced_on_large_layers(case):
