@@ -56,6 +56,13 @@ def closest_pairs(q: np.ndarray, sa: np.ndarray, sb: np.ndarray, radius: float, 
     return SegmentGrid(sa, sb, radius).closest(q, skip=skip, only=only)
 
 
+def xy_length(d: np.ndarray) -> np.ndarray:
+    """np.linalg.norm(d, axis=1) of (n, 2) rows, to the bit (the same two squares and one
+    sum), without its cost on strided columns."""
+    x, y = d[:, 0], d[:, 1]
+    return np.sqrt(x * x + y * y)
+
+
 def local_nearest(qi: np.ndarray, si: np.ndarray, d: np.ndarray, t: np.ndarray,
                   prev_seg: np.ndarray, next_seg: np.ndarray, in_order: bool = False) -> np.ndarray:
     """Mask of the pairs that are a nearest point of their polyline, not merely of one segment.
@@ -106,7 +113,7 @@ def _moves(program):
     from .gcode import ARC, MOVE
     p0 = program.start_xyz
     p1 = program.xyz
-    moved = np.linalg.norm(p1[:, :2] - p0[:, :2], axis=1) > 1e-9
+    moved = xy_length(p1[:, :2] - p0[:, :2]) > 1e-9
     motion = ((program.kind == MOVE) | (program.kind == ARC)) & moved
     ext = motion & (program.de > 1e-9)
     return p0, p1, ext, motion & ~ext
@@ -114,7 +121,7 @@ def _moves(program):
 
 def _samples(a: np.ndarray, b: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mid-points of pieces <= step along moves a -> b: points, move of each, parameter t."""
-    ln = np.linalg.norm(b[:, :2] - a[:, :2], axis=1)
+    ln = xy_length(b[:, :2] - a[:, :2])
     n = np.maximum(1, np.ceil(ln / step).astype(np.int64))
     row = np.repeat(np.arange(len(a)), n)
     k = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
@@ -157,11 +164,9 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
     if len(ei) == 0:
         return res
     path = np.cumsum(trav)[ei]                # strands: extrusions not broken by a travel
-    seg_len = np.linalg.norm(p1[ei, :2] - p0[ei, :2], axis=1)
+    seg_len = xy_length(p1[ei, :2] - p0[ei, :2])
     s0 = np.concatenate([[0.0], np.cumsum(seg_len)[:-1]])
     btop = np.maximum(p0[ei, 2], p1[ei, 2])
-    slo = np.minimum(p0[ei, :2], p1[ei, :2])
-    shi = np.maximum(p0[ei, :2], p1[ei, :2])
     joined = np.concatenate([path[1:] == path[:-1], [False]])
     idx = np.arange(len(ei))
     next_seg = np.where(joined, idx + 1, -1)
@@ -177,7 +182,6 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
         fx = np.asarray(fixed, bool)[ei]
         pure = fx & ((prev_seg < 0) | fx[np.maximum(prev_seg, 0)]) & ((next_seg < 0) | fx[np.maximum(next_seg, 0)])
         bead_hi = np.where(pure, btop, np.inf)
-        bead_lo = np.full(len(ei), np.inf)          # one-sided: only how far the bead is above
         if len(qe):
             # Such a bead no higher than that over the lowest tip has no pair with any sample:
             # it need not be in the grid at all.
@@ -215,10 +219,12 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
                 # wanted (no later pair decides a verdict that counts), within the chunk's beads.
                 below = np.minimum(np.searchsorted(ei, line_of) + 1, np.repeat(hi_k, chunk)[:n])
                 qi, si, d, ts = whole.closest(q[:, :2], (tau + w) / 2.0 + rise * cot + 1e-6,
-                                              level=(q_low, bead_lo, bead_hi, floor - 1e-9) if level_on else None,
+                                              level=(q_low, None, bead_hi, floor - 1e-9) if level_on else None,
                                               below=below)
                 yield 0, n, qi, si, d, ts
                 return
+            slo = np.minimum(p0[ei, :2], p1[ei, :2])
+            shi = np.maximum(p0[ei, :2], p1[ei, :2])
             for c_start in range(0, n, chunk):
                 c0, c1 = c_start, min(len(q), c_start + chunk)
                 hi = int(np.searchsorted(ei, line_of[c1 - 1]))
@@ -258,7 +264,7 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
                     mask = np.zeros(len(ei), bool)
                     mask[cand] = True
                     qi, si, d, ts = whole.closest(cq[:, :2], reach, segs=mask,
-                                                  level=(q_low[c0:c1], bead_lo, bead_hi, floor - 1e-9) if level_on
+                                                  level=(q_low[c0:c1], None, bead_hi, floor - 1e-9) if level_on
                                                   else None)
                 else:
                     qi, ci, d, ts = closest_pairs(cq[:, :2], p0[ei[cand], :2], p1[ei[cand], :2], reach, step)
@@ -299,7 +305,7 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
                     # The foot must be this strand's nearest point, not a clamped joint.
                     qr = np.searchsorted(ei, r)          # the query's own segment, as a bead
                     mine &= ~((u >= 1 - 1e-9) & (next_seg[qr] >= 0)) & ~((u <= 1e-9) & (prev_seg[qr] >= 0))
-                d[qe] = np.linalg.norm(a[:, :2] + ab * u[:, None] - qpt, axis=1)
+                d[qe] = xy_length(a[:, :2] + ab * u[:, None] - qpt)
                 zt[qe] = a[:, 2] + (b[:, 2] - a[:, 2]) * u
                 uq[qe] = u
                 drop = np.zeros(len(qi), bool)

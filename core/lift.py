@@ -13,7 +13,7 @@ import numpy as np
 
 from .antialias import Params, PathSet
 from .gcode import ARC, MOVE, Program
-from .interference import check_moves, eps, surface_height
+from .interference import check_moves, eps, surface_height, xy_length
 from .spatial import stable_order
 
 # The replay is held to the tolerance less this margin (mm), and a lifted vertex ends a little
@@ -46,7 +46,7 @@ def layer_moves(program: Program, items: list, paths: PathSet) -> tuple:
     us = u[src_row]
     a, b = program.start_xyz[us], program.xyz[us]
     k = program.kind[us]
-    moved = np.linalg.norm(b[:, :2] - a[:, :2], axis=1) > 1e-9
+    moved = xy_length(b[:, :2] - a[:, :2]) > 1e-9
     keep = np.ones(len(u), bool)
     keep[src_row] = ((k == MOVE) | (k == ARC)) & moved & ~program.unsafe[us]
     p0 = np.empty((len(u), 3))
@@ -65,7 +65,7 @@ def layer_moves(program: Program, items: list, paths: PathSet) -> tuple:
         return z3, z3, np.zeros(0, bool), np.zeros(0, bool), np.zeros(0, np.int64)
     # A travel where an item begins away from where the last one (with rows) ended.
     head = np.nonzero(item[1:] != item[:-1])[0] + 1
-    jump = head[np.linalg.norm(p0[head, :2] - p1[head - 1, :2], axis=1) > 5e-4]
+    jump = head[xy_length(p0[head, :2] - p1[head - 1, :2]) > 5e-4]
     if len(jump):
         # np.insert's result, made at once: row i moves down by the jumps at or before it.
         n, m = len(p0), len(jump)
@@ -79,7 +79,7 @@ def layer_moves(program: Program, items: list, paths: PathSet) -> tuple:
         v2 = np.full(n + m, -1, np.int64)
         v2[at] = vtx
         p0, p1, ext, vtx = q0, q1, e2, v2
-    moved = np.linalg.norm(p1[:, :2] - p0[:, :2], axis=1) > 1e-9
+    moved = xy_length(p1[:, :2] - p0[:, :2]) > 1e-9
     return p0, p1, ext & moved, ~ext & moved, vtx
 
 
@@ -164,7 +164,7 @@ def _settle(program: Program, items: list, paths: PathSet, params: Params, tol: 
     # layer's Z): they never plough, whatever is lifted.
     query = np.arange(len(vtx)) >= int(np.argmax(mine))
     zq = np.minimum(p0[ext & query, 2], p1[ext & query, 2])
-    rise = float(np.clip(max(top, float(np.maximum(p0[ext, 2], p1[ext, 2]).max())) - zq.min(), 0.0, 2.0))
+    rise = max(0.0, min(max(top, float(np.maximum(p0[ext, 2], p1[ext, 2]).max())) - float(zq.min()), 2.0))
     lin: list = []
     # Source lines never move: a pair of a source bead (among source beads) no higher than
     # tol - margin above the tip's move can never plough, and is not paired.
@@ -190,6 +190,11 @@ def _settle(program: Program, items: list, paths: PathSet, params: Params, tol: 
         zt = np.where(src_q[k], zq_src[k], z[vq0[k]] + (z[vq1[k]] - z[vq0[k]]) * uq[k])
         return zb - zt - surf[k]
 
+    over = (np.where(src_b, zb_src, z[vb0] + (z[vb1] - z[vb0]) * ts) -
+            np.where(src_q, zq_src, z[vq0] + (z[vq1] - z[vq0]) * uq) - surf) > tol - _MARGIN
+    if not over[fix].any():
+        # Nothing to mend (most layers): nothing moves, and what ploughs now is what is left.
+        return int(len(_distinct(sample[over])))
     # Pairs by the vertices their bead depends on, for the worklist below.
     pair_of_v = np.concatenate([np.nonzero(~src_b)[0]] * 2)
     v_of = np.concatenate([vb0[~src_b], vb1[~src_b]])

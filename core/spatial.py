@@ -224,9 +224,10 @@ class SegmentGrid:
         whose two keys are equal are not wanted (left out before any distance is taken); segs
         (a mask over the segments) limits the pairs to those segments; only = (key per query,
         key per segment) keeps the pairs whose keys are equal; level = (height per query, lowest
-        and highest height per segment, h): pairs whose segment's heights all lie within h of the
-        query's are left out (they are not wanted: see order.interference_pairs); below (one
-        integer per query): only the segments numbered below it (see candidates)."""
+        and highest height per segment, h; lowest None: no segment is below its queries): pairs
+        whose segment's heights all lie within h of the query's are left out (they are not
+        wanted: see order.interference_pairs); below (one integer per query): only the
+        segments numbered below it (see candidates)."""
         r = self.radius if radius is None else float(radius)
         q = np.asarray(q, float).reshape(-1, 2)
         qi, si = self.candidates(q, below)
@@ -241,7 +242,8 @@ class SegmentGrid:
             qi, si = qi[want], si[want]
         if level is not None and len(qi):
             zq = np.asarray(level[0])[qi]
-            want = np.maximum(np.asarray(level[2])[si] - zq, zq - np.asarray(level[1])[si]) > level[3]
+            above = np.asarray(level[2])[si] - zq
+            want = (above if level[1] is None else np.maximum(above, zq - np.asarray(level[1])[si])) > level[3]
             qi, si = qi[want], si[want]
         if len(qi) == 0:
             return qi, si, np.zeros(0), np.zeros(0)

@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sublayer.core import lift, pipeline
-from sublayer.core.interference import check_moves
+from sublayer.core.interference import check_moves, xy_length
 from sublayer.core.spatial import SegmentGrid, stable_order
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -25,6 +25,16 @@ def test_stable_order_is_argsorts_stable_order(xs, n):
     """The radix order (one or two 16-bit passes) is numpy's stable argsort, ties included."""
     key = np.asarray(xs, np.int64) % n
     assert stable_order(key, n).tolist() == np.argsort(key, kind="stable").tolist()
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.floats(-1e6, 1e6), st.floats(-1e6, 1e6)), max_size=40), st.sampled_from([1.0, 1e-7, 1e3]))
+def test_xy_length_is_numpys_norm_to_the_bit(xy, scale):
+    d = np.asarray(xy, float).reshape(-1, 2) * scale
+    assert xy_length(d).tobytes() == np.linalg.norm(d, axis=1).tobytes()
+    # On the columns of wider rows too (the checker's p1[:, :2] - p0[:, :2]).
+    d3 = np.concatenate([d, np.ones((len(d), 1))], axis=1)
+    assert xy_length(d3[:, :2]).tobytes() == np.linalg.norm(d3[:, :2], axis=1).tobytes()
 
 
 coord = st.floats(-5, 5, allow_nan=False, width=32)
@@ -53,6 +63,10 @@ def test_closest_below_and_use_are_the_pairs_filtered(verts, pts, r, data):
     keep = si < bound[qi]
     got = g.closest(q, level=lv, below=bound)
     for x, y in zip(got, (qi[keep], si[keep], d[keep], t[keep])):
+        assert np.array_equal(x, y)
+    # A one-sided level (no lowest heights) is the level with every lowest height infinite.
+    one = g.closest(q, level=(lv[0], None, lv[2], lv[3]), below=bound)
+    for x, y in zip(one, g.closest(q, level=(lv[0], np.full(len(a), np.inf), lv[2], lv[3]), below=bound)):
         assert np.array_equal(x, y)
     # A grid of some segments only: the pairs of those, numbered as among all.
     use = np.asarray(data.draw(st.lists(st.booleans(), min_size=len(a), max_size=len(a))), bool)
