@@ -317,9 +317,9 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
         # Per node, the other nodes it has pairs with and twice how many (what placing it
         # takes from the matches while they are unplaced).
         pair_key, pair_count = np.unique((qi[other] >> 1) * n + (pi[other] >> 1), return_counts=True)
-        mate_at = np.searchsorted(pair_key // n, np.arange(n + 1)).tolist()
-        mate_l, twice_l = (pair_key % n).tolist(), (2 * pair_count).tolist()
-        mates = [list(zip(mate_l[mate_at[i]:mate_at[i + 1]], twice_l[mate_at[i]:mate_at[i + 1]])) for i in range(n)]
+        mates: list = [[] for _ in range(n)]
+        for j, x, m in zip((pair_key // n).tolist(), (pair_key % n).tolist(), (2 * pair_count).tolist()):
+            mates[j].append((x, m))
         # Static lower bound: nodes none of whose entries can ever be reached for free.
         lonely = ~(entry_ok.reshape(n, 2) & allowed).any(axis=1)
         lonely_cost = np.where(lonely, np.min(gc, axis=1), 0.0)
@@ -356,6 +356,7 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
     undo_log: list = []
     cur, cost = -1, 0.0
     rows: dict = {-1: d_start_l}
+    step = [(e >> 1, bool(e & 1)) for e in range(2 * n)]       # what the order says of entry e
 
     def candidates(limit: int) -> list:
         """The first `limit` available entries by (cost, distance, node, orientation), as
@@ -431,15 +432,16 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
                             del av[bisect_left(av, (v, x))]
                             insort(av, (0.0, x))
         lost = 0
-        for x, m in mates[j]:
-            if not placed[x]:
-                lost += m
+        if matches > 0:             # else no unplaced pair is left to lose
+            for x, m in mates[j]:
+                if not placed[x]:
+                    lost += m
         undo_log.append((j, cur, c, bumped, lost))
         matches -= lost
         lb -= lonely_l[j]
         cost += c
         cur = e ^ 1
-        seq.append((j, bool(e & 1)))
+        seq.append(step[e])
 
     def undo() -> None:
         # apply's steps undone in reverse order.
