@@ -95,11 +95,13 @@ def near_rows(p0: np.ndarray, p1: np.ndarray, mine: np.ndarray, r: float) -> np.
     m_idx = np.nonzero(mine)[0]
     # One box per row while they are few (a long run's box can cover the layer), else one per
     # run of consecutive rows.
-    starts = m_idx if len(m_idx) <= 1024 else np.nonzero(mine & np.concatenate([[True], ~mine[:-1]]))[0]
-    # Runs of mine rows are contiguous: one reduceat over them gives every run's box.
-    first = np.searchsorted(m_idx, starts)
-    blo = np.minimum.reduceat(lo[m_idx], first, axis=0) - r
-    bhi = np.maximum.reduceat(hi[m_idx], first, axis=0) + r
+    if len(m_idx) <= 1024:
+        blo, bhi = lo[m_idx] - r, hi[m_idx] + r
+    else:
+        # Runs of mine rows are contiguous: one reduceat over them gives every run's box.
+        first = np.searchsorted(m_idx, np.nonzero(mine & np.concatenate([[True], ~mine[:-1]]))[0])
+        blo = np.minimum.reduceat(lo[m_idx], first, axis=0) - r
+        bhi = np.maximum.reduceat(hi[m_idx], first, axis=0) + r
     other = np.nonzero(~mine)[0]
     hit = _boxes_meet(lo[other], hi[other], blo, bhi, r / 4)
     keep[other[hit]] = True
@@ -122,19 +124,19 @@ def _boxes_meet(lo: np.ndarray, hi: np.ndarray, blo: np.ndarray, bhi: np.ndarray
     def span(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return np.floor((a - origin) / c).astype(np.int64), np.floor((b - origin) / c).astype(np.int64)
 
+    # On flat indices (row x of (nx + 1) x w cells at x * w): a few whole-array calls each.
+    w = ny + 1
     i0, i1 = span(blo, bhi)
-    paint = np.zeros((nx + 1, ny + 1), np.int64)
-    np.add.at(paint, (i0[:, 0], i0[:, 1]), 1)
-    np.add.at(paint, (i1[:, 0] + 1, i0[:, 1]), -1)
-    np.add.at(paint, (i0[:, 0], i1[:, 1] + 1), -1)
-    np.add.at(paint, (i1[:, 0] + 1, i1[:, 1] + 1), 1)
-    covered = (paint.cumsum(axis=0).cumsum(axis=1)[:nx, :ny] > 0).astype(np.int64)
-    area = np.zeros((nx + 1, ny + 1), np.int64)
-    area[1:, 1:] = covered.cumsum(axis=0).cumsum(axis=1)
+    a0, b0, a1, b1 = i0[:, 0] * w, i0[:, 1], (i1[:, 0] + 1) * w, i1[:, 1] + 1
+    size = (nx + 1) * w
+    paint = (np.bincount(np.concatenate([a0 + b0, a1 + b1]), minlength=size) -
+             np.bincount(np.concatenate([a1 + b0, a0 + b1]), minlength=size)).reshape(nx + 1, w)
+    area = np.zeros((nx + 1, w), np.int64)
+    area[1:, 1:] = (paint.cumsum(axis=0).cumsum(axis=1)[:nx, :ny] > 0).cumsum(axis=0).cumsum(axis=1)
+    area = area.ravel()
     j0, j1 = span(lo, hi)
-    hits = area[j1[:, 0] + 1, j1[:, 1] + 1] - area[j0[:, 0], j1[:, 1] + 1] - area[j1[:, 0] + 1, j0[:, 1]] \
-        + area[j0[:, 0], j0[:, 1]]
-    return hits > 0
+    x0, y0, x1, y1 = j0[:, 0] * w, j0[:, 1], (j1[:, 0] + 1) * w, j1[:, 1] + 1
+    return area[x1 + y1] - area[x0 + y1] - area[x1 + y0] + area[x0 + y0] > 0
 
 
 def _distinct(x: np.ndarray) -> np.ndarray:
@@ -225,9 +227,11 @@ def _settle(program: Program, items: list, paths: PathSet, params: Params, tol: 
         n = hi - lo
         # The pairs just mended stay in the list: where a tip's vertex is held at the top, the
         # other keeps rising until the pair is mended.
-        active = _distinct(np.concatenate([pair_of_v[np.repeat(lo - np.cumsum(n) + n, n) + np.arange(int(n.sum()))],
-                                           mend]))
-        active = active[fix[active]]
+        # (Marked over all pairs, not sorted: the same ascending list, each once.)
+        mark = np.zeros(len(qr), bool)
+        mark[pair_of_v[np.repeat(lo - np.cumsum(n) + n, n) + np.arange(int(n.sum()))]] = True
+        mark[mend] = True
+        active = np.nonzero(mark & fix)[0]
     else:
         return None
     bad = depth_of(np.arange(len(qr))) > tol - _MARGIN

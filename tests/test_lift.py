@@ -151,3 +151,27 @@ def test_the_settles_grid_of_some_beads_gives_the_pairs_of_all(layers, monkeypat
         assert len(f) == len(s)
         for a, b in zip(f, s):
             assert np.array_equal(a, b)
+
+
+box = st.tuples(st.floats(-20, 20), st.floats(-20, 20), st.floats(0, 6), st.floats(0, 6))
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.lists(box, min_size=1, max_size=30), st.lists(box, min_size=1, max_size=12), st.floats(0.05, 2))
+def test_boxes_meet_is_the_cell_spans_meeting(boxes, painted, cell):
+    """near_rows' summed-area lookup answers, for every box, whether its span of grid cells
+    meets the span of one painted box: the pairwise comparison it stands for."""
+    a = np.asarray(boxes, float)
+    b = np.asarray(painted, float)
+    lo, hi, blo, bhi = a[:, :2], a[:, :2] + a[:, 2:], b[:, :2], b[:, :2] + b[:, 2:]
+    got = lift._boxes_meet(lo, hi, blo, bhi, cell)
+    origin = np.minimum(lo.min(axis=0), blo.min(axis=0))
+    top = np.maximum(hi.max(axis=0), bhi.max(axis=0))
+    c = max(cell, float(np.sqrt(np.prod(top - origin + 1e-9) / (1 << 20))), 1e-6)
+
+    def span(x):
+        return np.floor((x - origin) / c).astype(np.int64)
+
+    j0, j1, i0, i1 = span(lo), span(hi), span(blo), span(bhi)
+    want = ((j0[:, None] <= i1[None]) & (i0[None] <= j1[:, None])).all(axis=2).any(axis=1)
+    assert got.tolist() == want.tolist()
