@@ -13,7 +13,7 @@ import math
 import time
 from bisect import bisect_left, bisect_right, insort
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
@@ -246,18 +246,32 @@ def _pairs(q: np.ndarray, p: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarr
     return qi, pi, sq[qi, pi]
 
 
-def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: np.ndarray,
-           src: np.ndarray, dst: np.ndarray, start_xy: np.ndarray, made0: np.ndarray, D: float,
-           budget_s: float, clock: Callable[[], float] = time.perf_counter,
-           max_expansions: int | None = None, branch: int = 3) -> SearchResult:
-    """Seam-minimising topological order of n nodes (paths first[i] -> last[i]).
+class _Layer(NamedTuple):
+    """What the search reads of a layer, made once per call: Python lists (see search)."""
+    whole_rows: bool            # distances as whole rows (a small layer) or listed within D
+    ex: np.ndarray | None       # endpoints' x and y, where rows or ties are measured
+    ey: np.ndarray | None
+    d_start: list               # distance from the start to each entry
+    start_close: list           # entries within D of the start (nearest first if listed)
+    close_at: list              # a large layer's entries within D of each endpoint, nearest
+    close_e: list               # first: close_e[close_at[k]:close_at[k + 1]]
+    nbrs: list                  # per endpoint, the endpoints within D (PointGrid's test)
+    start_nb: list              # the same of the start
+    matches: int                # pairs within D between different nodes
+    mates: list                 # per node, (other node, twice its pairs with it)
+    lonely: list                # per node, the gap it must cost (no entry ever free), else 0
+    lb: float                   # their sum
+    base: list                  # per entry, a gap's cost there (0 where a gap already is)
+    ent: list                   # per node, its allowed entries: (2j,) or (2j, 2j + 1)
+    succ: list                  # per node, its successors in the graph
+    indeg: list                 # per node, its predecessors' count
 
-    gap_cost (n,2): cost of a new gap at the entry of node i forward (0) or reversed (1).
-    Edges src -> dst must be acyclic. made0: points where gaps already are.
-    """
+
+def _layer(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: np.ndarray,
+           src: np.ndarray, dst: np.ndarray, start_xy: np.ndarray, made0: np.ndarray,
+           D: float) -> _Layer:
+    """The search's view of n >= 1 paths: distances, pairs within D, bound, costs, graph."""
     n = len(first)
-    if n == 0:
-        return SearchResult([], 0.0, 0.0, [], 0, True)
     ends = np.empty((2 * n, 2))          # endpoint 2i: first vertex of i, 2i+1: its last
     ends[0::2], ends[1::2] = first, last
     d_start = np.hypot(*(ends - start_xy).T)
@@ -317,7 +331,7 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
         # Per node, the other nodes it has pairs with and twice how many (what placing it
         # takes from the matches while they are unplaced).
         pair_key, pair_count = np.unique((qi[other] >> 1) * n + (pi[other] >> 1), return_counts=True)
-        mates: list = [[] for _ in range(n)]
+        mates = [[] for _ in range(n)]
         for j, x, m in zip((pair_key // n).tolist(), (pair_key % n).tolist(), (2 * pair_count).tolist()):
             mates[j].append((x, m))
         # Static lower bound: nodes none of whose entries can ever be reached for free.
@@ -327,7 +341,7 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
         lonely_l = lonely_cost.tolist()
         start_nb = start_nb.tolist()
         base = np.where(free, 0.0, gc.reshape(-1)).tolist()
-        ent = [(2 * j, 2 * j + 1) if r else (2 * j,) for j, r in enumerate(can_rev.tolist())]
+        ent = [(2 * j, 2 * j + 1) if r else (2 * j,) for j, r in enumerate(np.asarray(can_rev, bool).tolist())]
     if len(src):
         succ_order = np.argsort(src, kind="stable")
         s_start = np.searchsorted(src[succ_order], np.arange(n + 1)).tolist()
@@ -336,6 +350,25 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
         indeg = np.bincount(dst, minlength=n).tolist()
     else:
         succ, indeg = [[]] * n, [0] * n
+    return _Layer(whole_rows, ex, ey, d_start_l, start_close, close_at, close_e, nbrs, start_nb,
+                  matches, mates, lonely_l, lb, base, ent, succ, indeg)
+
+
+def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: np.ndarray,
+           src: np.ndarray, dst: np.ndarray, start_xy: np.ndarray, made0: np.ndarray, D: float,
+           budget_s: float, clock: Callable[[], float] = time.perf_counter,
+           max_expansions: int | None = None, branch: int = 3) -> SearchResult:
+    """Seam-minimising topological order of n nodes (paths first[i] -> last[i]).
+
+    gap_cost (n,2): cost of a new gap at the entry of node i forward (0) or reversed (1).
+    Edges src -> dst must be acyclic. made0: points where gaps already are.
+    """
+    n = len(first)
+    if n == 0:
+        return SearchResult([], 0.0, 0.0, [], 0, True)
+    (whole_rows, ex, ey, d_start_l, start_close, close_at, close_e, nbrs, start_nb,
+     matches, mates, lonely_l, lb, base, ent, succ, indeg) = _layer(
+        first, last, can_rev, gap_cost, src, dst, start_xy, made0, D)
 
     # The search's state is Python ints and lists: a step touches a few entries, which plain
     # Python updates faster than a numpy call would. Entry e is node e >> 1 in orientation
