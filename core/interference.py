@@ -81,17 +81,15 @@ def local_nearest(qi: np.ndarray, si: np.ndarray, d: np.ndarray, t: np.ndarray,
     key = qi.astype(np.int64) * S + si
     at0 = t <= 1e-9
     at1 = t >= 1 - 1e-9
-    idx = np.arange(S)
-    if in_order or (np.all(key[1:] > key[:-1]) and np.all((prev_seg == idx - 1) | (prev_seg < 0)) and
-                    np.all((next_seg == idx + 1) | (next_seg < 0))):
+    if in_order or (np.all(key[1:] > key[:-1]) and np.all((prev_seg == np.arange(S) - 1) | (prev_seg < 0)) and
+                    np.all((next_seg == np.arange(S) + 1) | (next_seg < 0))):
         # Pairs sorted by (query, segment) and polylines numbered along: the adjoining
         # segment's pair with the same query, if there is one, is the next pair or the last.
-        inf = np.array([np.inf])
-        before = np.concatenate([[False], key[:-1] == key[1:] - 1]) & (prev_seg[si] >= 0)
-        after = np.concatenate([key[1:] == key[:-1] + 1, [False]]) & (next_seg[si] >= 0)
-        d_prev = np.where(before, np.concatenate([inf, d[:-1]]), np.inf)
-        d_next = np.where(after, np.concatenate([d[1:], inf]), np.inf)
-        return ~(at0 & (d_prev < d - 1e-9)) & ~(at1 & (d_next <= d + 1e-9))
+        # adj[i]: pair i + 1 is pair i's with the next segment (so pair i's with the previous).
+        adj = key[1:] == key[:-1] + 1
+        keep[1:] = ~(at0[1:] & adj & (prev_seg[si[1:]] >= 0) & (d[:-1] < d[1:] - 1e-9))
+        keep[:-1] &= ~(at1[:-1] & adj & (next_seg[si[:-1]] >= 0) & (d[1:] <= d[:-1] + 1e-9))
+        return keep
     o = np.argsort(key)
     ks = key[o]
 
@@ -284,6 +282,7 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
                 arc_q = arc_of[c0 + qi]
                 arc_b = s0[si] + seg_len[si] * ts
                 keep &= ~((path[si] == path[qseg]) & (arc_q - arc_b < own_window))
+            keep = np.flatnonzero(keep)
             qi, si, d, ts = qi[keep], si[keep], d[keep], ts[keep]
             zb = p0[ei[si], 2] + (p1[ei[si], 2] - p0[ei[si], 2]) * ts
             zt = cq[qi, 2].copy()
@@ -310,8 +309,9 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
                 uq[qe] = u
                 drop = np.zeros(len(qi), bool)
                 drop[qe[~mine]] = True
-                qi, si, d, zb, zt = qi[~drop], si[~drop], d[~drop], zb[~drop], zt[~drop]
-                ts, uq = ts[~drop], uq[~drop]
+                kept = np.flatnonzero(~drop)
+                qi, si, d, zb, zt = qi[kept], si[kept], d[kept], zb[kept], zt[kept]
+                ts, uq = ts[kept], uq[kept]
             depth = zb - (zt + surface_height(d, w, tau, alpha_deg))
             if linear is not None and name == "ext":
                 # Every pair as it depends on heights: depth = zb(ts) - zt(uq) - surface(d),

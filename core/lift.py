@@ -60,6 +60,7 @@ def layer_moves(program: Program, items: list, paths: PathSet) -> tuple:
     p0[~src_row], p1[~src_row] = xr[up - 1], xr[up]
     ext[~src_row] = paths.e[up] > 0
     vtx[~src_row] = up
+    keep = np.flatnonzero(keep)
     p0, p1, ext, vtx, item = p0[keep], p1[keep], ext[keep], vtx[keep], item[keep]
     if len(p0) == 0:
         return z3, z3, np.zeros(0, bool), np.zeros(0, bool), np.zeros(0, np.int64)

@@ -274,6 +274,8 @@ class SegmentGrid:
         d = np.add(ex, ey, out=ex)
         np.sqrt(d, out=d)
         ok = d <= r
+        # (One index for the four: a boolean mask is found anew by each, slowly when mixed.)
+        ok = np.flatnonzero(ok)
         return qi[ok], si[ok], d[ok], t[ok]
 
     def _keys(self) -> np.ndarray:
