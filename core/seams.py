@@ -240,8 +240,9 @@ def _pairs(q: np.ndarray, p: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarr
         qi, pi = qi[o], pi[o]
         d = q[qi] - p[pi]
         return qi, pi, np.einsum("ij,ij->i", d, d)
-    d = q[:, None, :] - p[None, :, :]
-    sq = np.einsum("ijk,ijk->ij", d, d)
+    dx = q[:, 0, None] - p[None, :, 0]
+    dy = q[:, 1, None] - p[None, :, 1]
+    sq = dx * dx + dy * dy
     qi, pi = np.nonzero(sq <= r * r)
     return qi, pi, sq[qi, pi]
 
