@@ -215,7 +215,8 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
                 # A pair counts only on a bead printed before its sample, and local_nearest looks
                 # at the next bead along: the first bead at or after the sample is the last one
                 # wanted (no later pair decides a verdict that counts), within the chunk's beads.
-                below = np.minimum(np.searchsorted(ei, line_of) + 1, np.repeat(hi_k, chunk)[:n])
+                own = qseg_of if name == "ext" else np.searchsorted(ei, line_of)
+                below = np.minimum(own + 1, np.repeat(hi_k, chunk)[:n])
                 qi, si, d, ts = whole.closest(q[:, :2], (tau + w) / 2.0 + rise * cot + 1e-6,
                                               level=(q_low, None, bead_hi, floor - 1e-9) if level_on else None,
                                               below=below)
