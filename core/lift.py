@@ -193,8 +193,12 @@ def _settle(program: Program, items: list, paths: PathSet, params: Params, tol: 
         zt = np.where(src_q[k], zq_src[k], z[vq0[k]] + (z[vq1[k]] - z[vq0[k]]) * uq[k])
         return zb - zt - surf[k]
 
-    over = (np.where(src_b, zb_src, z[vb0] + (z[vb1] - z[vb0]) * ts) -
-            np.where(src_q, zq_src, z[vq0] + (z[vq1] - z[vq0]) * uq) - surf) > tol - _MARGIN
+    def ploughing() -> np.ndarray:
+        """depth_of(every pair) > tol - margin, without gathering every array by the identity."""
+        return (np.where(src_b, zb_src, z[vb0] + (z[vb1] - z[vb0]) * ts) -
+                np.where(src_q, zq_src, z[vq0] + (z[vq1] - z[vq0]) * uq) - surf) > tol - _MARGIN
+
+    over = ploughing()
     if not over[fix].any():
         # Nothing to mend (most layers): nothing moves, and what ploughs now is what is left.
         return int(len(_distinct(sample[over])))
@@ -235,8 +239,7 @@ def _settle(program: Program, items: list, paths: PathSet, params: Params, tol: 
         active = np.nonzero(mark & fix)[0]
     else:
         return None
-    bad = depth_of(np.arange(len(qr))) > tol - _MARGIN
-    return int(len(_distinct(sample[bad])))
+    return int(len(_distinct(sample[ploughing()])))
 
 
 def lift_ploughs(program: Program, items: list, paths: PathSet, params: Params, tol: float,

@@ -94,11 +94,6 @@ def sample_segments(a: np.ndarray, b: np.ndarray, step: float) -> tuple[np.ndarr
     return pts, seg
 
 
-def _runs(n: np.ndarray) -> np.ndarray:
-    """0..n[i]-1 for every i, concatenated: a vectorised "arange per row"."""
-    return np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
-
-
 class SegmentGrid:
     """Segments a[i] -> b[i] registered in every cell of a uniform XY grid that their radius-r
     neighbourhood can reach, so that a query looks at its own cell only: each (query, segment)
@@ -142,7 +137,8 @@ class SegmentGrid:
         i0, i1 = np.minimum(np.maximum(i0, 0), nx - 1), np.minimum(np.maximum(i1, 0), nx - 1)
         ncol = i1 - i0 + 1
         s = np.repeat(np.arange(S), ncol)
-        col = i0[s] + _runs(ncol)
+        # i0[s] + (0 .. ncol[s] - 1), in one repeat.
+        col = np.repeat(i0 - np.cumsum(ncol) + ncol, ncol) + np.arange(len(s))
         # The part of segment s whose X is within r of the column's strip.
         x0 = lo[0] + col * c - r
         x1 = x0 + c + 2 * r
@@ -159,7 +155,7 @@ class SegmentGrid:
         j1 = np.floor((np.maximum(y0, y1) + r - lo[1]) / c).astype(np.int64)
         j0, j1 = np.minimum(np.maximum(j0, 0), ny - 1), np.minimum(np.maximum(j1, 0), ny - 1)
         nrow = j1 - j0 + 1
-        k = np.repeat(col * ny + j0, nrow) + _runs(nrow)
+        k = np.repeat(col * ny + j0 - np.cumsum(nrow) + nrow, nrow) + np.arange(int(nrow.sum()))
         seg = np.repeat(s, nrow)
         # Stable: within a cell, segments stay in ascending order.
         o = stable_order(k, nx * ny)
