@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 import time
-from bisect import bisect_left, bisect_right, insort
+from bisect import bisect_left, insort
 from dataclasses import dataclass
 from typing import Callable, NamedTuple
 
@@ -375,16 +375,19 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
     # Python updates faster than a numpy call would. Entry e is node e >> 1 in orientation
     # e & 1. base: a gap's cost at each entry (0 where a gap already is near). is_av[e]: it
     # may come next (node unplaced and free of predecessors, orientation allowed); av holds
-    # those as (key[e], e), sorted: by gap cost on a large layer (see candidates), by entry
-    # alone on a small one, whose candidates read base themselves (a gap made moves nothing).
-    key = base if not whole_rows else [0.0] * (2 * n)
+    # those as key[e], sorted, an int: on a large layer the rank of its gap cost among the
+    # layer's, times 2n, plus e (by gap cost, then entry: see candidates); on a small one e
+    # alone, its candidates reading base themselves (a gap made moves nothing).
+    n2 = 2 * n
+    rank = {v: i for i, v in enumerate(sorted(set(base) | {0.0}))}
+    key = list(range(n2)) if whole_rows else [rank[b] * n2 + x for x, b in enumerate(base)]
+    free_key = rank[0.0] * n2                   # + e: the key of an entry a gap has freed
     is_av = [False] * (2 * n)
     for j in range(n):
         if indeg[j] == 0:
             for x in ent[j]:
                 is_av[x] = True
-    av = sorted((key[x], x) for x in range(2 * n) if is_av[x])
-    inf = math.inf
+    av = sorted(key[x] for x in range(2 * n) if is_av[x])
     placed = [False] * n
     seq: list = []
     undo_log: list = []
@@ -403,9 +406,9 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
             if r is None:
                 r = rows[cur] = np.hypot(ex - ex[cur], ey - ey[cur]).tolist()
             if len(av) == 1:
-                e = av[0][1]
+                e = av[0]
                 return [(base[e], True, e) if r[e] > D else (0.0, False, e)]
-            keys = [(base[e], r[e], e) if r[e] > D else (0.0, r[e], e) for _, e in av]
+            keys = [(base[e], r[e], e) if r[e] > D else (0.0, r[e], e) for e in av]
             if limit == 1:
                 c, d, e = min(keys)
                 return [(c, d > D, e)]
@@ -420,9 +423,12 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
         skip = {e for _, _, e in out}
         i, n_av = 0, len(av)
         while i < n_av:
-            b = av[i][0]
-            j = bisect_right(av, (b, inf), i)
-            grp = [e for _, e in av[i:j] if e not in skip] if skip else [e for _, e in av[i:j]]
+            k = av[i] // n2 + 1                  # the next gap cost's rank
+            j = bisect_left(av, k * n2, i)
+            grp = [k % n2 for k in av[i:j]]
+            b = base[grp[0]]
+            if skip:
+                grp = [e for e in grp if e not in skip]
             if len(grp) > 1:
                 # Tied on cost: the nearest first (distances only where they decide).
                 if cur < 0:
@@ -444,13 +450,13 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
         placed[j] = True
         for x in ent[j]:
             is_av[x] = False
-            del av[bisect_left(av, (key[x], x))]
+            del av[bisect_left(av, key[x])]
         for t in succ[j]:
             indeg[t] -= 1
             if indeg[t] == 0:
                 for x in ent[t]:
                     is_av[x] = True
-                    insort(av, (key[x], x))
+                    insort(av, key[x])
         bumped = None
         if gap:
             # A gap made: its ends' neighbourhoods are free from now on (what changed is kept
@@ -462,9 +468,11 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
                     if v:
                         bumped.append((x, v))
                         base[x] = 0.0
-                        if is_av[x] and not whole_rows:
-                            del av[bisect_left(av, (v, x))]
-                            insort(av, (0.0, x))
+                        if not whole_rows:
+                            if is_av[x]:
+                                del av[bisect_left(av, key[x])]
+                                insort(av, free_key + x)
+                            key[x] = free_key + x
         lost = 0
         if matches > 0:             # else no unplaced pair is left to lose
             for x, m in mates[j]:
@@ -484,19 +492,21 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
         if bumped:
             for x, v in bumped:
                 base[x] = v
-                if is_av[x] and not whole_rows:
-                    del av[bisect_left(av, (0.0, x))]
-                    insort(av, (v, x))
+                if not whole_rows:
+                    key[x] = rank[v] * n2 + x
+                    if is_av[x]:
+                        del av[bisect_left(av, free_key + x)]
+                        insort(av, key[x])
         for t in succ[j]:
             if indeg[t] == 0:
                 for x in ent[t]:
                     is_av[x] = False
-                    del av[bisect_left(av, (key[x], x))]
+                    del av[bisect_left(av, key[x])]
             indeg[t] += 1
         placed[j] = False
         for x in ent[j]:
             is_av[x] = True
-            insort(av, (key[x], x))
+            insort(av, key[x])
         matches += lost
         lb += lonely_l[j]
         cost -= c
