@@ -124,7 +124,7 @@ def _samples(a: np.ndarray, b: np.ndarray, step: float) -> tuple[np.ndarray, np.
     row = np.repeat(np.arange(len(a)), n)
     k = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
     t = (k + 0.5) / n[row]
-    return a[row] + (b[row] - a[row]) * t[:, None], row, t
+    return a[row] + (b - a)[row] * t[:, None], row, t
 
 
 def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarray, w: float,
