@@ -534,7 +534,7 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
     expansions = 0
     complete = True
     most = max_expansions if max_expansions is not None else math.inf
-    stack = [[candidates(branch), 0]]
+    stack = [iter(candidates(branch))]          # per depth, the candidates not yet tried
     while stack:
         if best_cost <= 1e-12:
             break
@@ -543,14 +543,13 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
                 (expansions % 16 == 0 and clock() - t0 > budget_s):
             complete = False
             break
-        frame = stack[-1]
-        if frame[1] >= len(frame[0]):
+        nxt = next(stack[-1], None)
+        if nxt is None:
             stack.pop()
             if stack:
                 undo()
             continue
-        c, gap, e = frame[0][frame[1]]
-        frame[1] += 1
+        c, gap, e = nxt
         if cost + c + lb - lonely_l[e >> 1] >= best_cost - 1e-9:
             continue
         apply(c, gap, e)
@@ -566,7 +565,7 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
                 best_cost, best_order = g, s
             undo()
             continue
-        stack.append([candidates(branch), 0])
+        stack.append(iter(candidates(branch)))
     while undo_log:
         undo()
     return SearchResult(best_order, best_cost, g_cost, g_order, expansions, complete)
