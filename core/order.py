@@ -1,8 +1,9 @@
 """Interference-free ordering of a layer's anti-aliased paths (Song et al., section 4).
 
 1. Interference: touched paths closer than eps = (tau + w)/2 + h cot(alpha) interfere. Every
-   resampled vertex is paired with every path segment within eps (PointGrid); per pair the sign
-   of the height difference at the segment's nearest point says which is lower there.
+   vertex and segment mid-point is paired with every path segment within eps (SegmentGrid); per
+   pair the sign of the height difference at the segment's nearest point says which is lower
+   there. The split's last pass pairs once for the graph too: a cut moves no bead.
 2. Splitting (paper, fig. 14): a path is cut where its height order against a neighbour flips,
    and where it would plough itself (a zigzag going downhill: an earlier, higher part of the same
    path within reach of a later, lower part), preferring cuts at sharp turns.
@@ -93,11 +94,10 @@ def _turn(ps: PathSet) -> np.ndarray:
     return out
 
 
-def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float, own: float, step: float,
-                       ident: np.ndarray | None = None, arc: np.ndarray | None = None, sample: float = 0.0,
+def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float, own: float,
+                       ident: np.ndarray | None = None, arc: np.ndarray | None = None,
                        keys: tuple[np.ndarray, np.ndarray] | None = None, own_only: bool = False,
-                       wanted: float | None = None, vertices: bool = True, grid: SegmentGrid | None = None,
-                       stash: dict | None = None):
+                       wanted: float | None = None, stash: dict | None = None):
     """Pairs (position, segment start vertex, dz, distance) of the samples of `paths` (every
     vertex and every segment's mid-point; a position is a vertex index, +0.5 for a mid-point)
     against the segments of `paths` within e, at the segment's nearest point (local minima of
@@ -110,10 +110,8 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     path whose neighbour key equals its own sample key (pairs the caller would drop); with
     own_only, a sample is paired with its own path only. wanted: the caller looks only at pairs
     with |dz| > wanted (the others may or may not be returned), which bounds the reach by the
-    heights the paths span (see _wanted_reach). vertices=False: the samples inside the segments
-    only. grid: the SegmentGrid of these paths' segments a call on the same ps, paths and reach
-    made (in stash["grid"], with its pairs in stash["pairs"]): a caller pairing other samples of
-    the same pieces builds no second one."""
+    heights the paths span (see _wanted_reach). stash: given, the pairs are also put in
+    stash["pairs"] (the split hands its last pass's to the graph)."""
     off = ps.off
     counts = np.diff(off)[paths]
     z = np.zeros(0, np.int64)
@@ -127,17 +125,12 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     chosen[verts] = True
     segs = verts[chosen[verts + 1] & (path_of_v[np.minimum(verts + 1, nv - 1)] == path_of_v[verts])]
     xyz = ps.xyz
-    # Samples: every vertex and points every <= `sample` mm inside each segment (the checker's
-    # spacing for the graph; 0: the mid-point only, enough to see where an order flips).
-    sl = np.linalg.norm(xyz[segs + 1, :2] - xyz[segs, :2], axis=1)
-    nin = np.maximum(1, np.ceil(sl / sample).astype(np.int64)) if sample > 0 else np.ones(len(segs), np.int64)
-    rep = np.repeat(np.arange(len(segs)), nin)
-    kk = np.arange(nin.sum()) - np.repeat(np.cumsum(nin) - nin, nin)
-    fr = (kk + 0.5) / nin[rep]
-    qv_in = verts if vertices else verts[:0]
-    pos = np.concatenate([qv_in.astype(float), segs[rep] + fr])
-    qxyz = np.vstack([xyz[qv_in], xyz[segs[rep]] + (xyz[segs[rep] + 1] - xyz[segs[rep]]) * fr[:, None]])
-    q_path = path_of_v[np.concatenate([qv_in, segs[rep]])]
+    # Samples: every vertex and every segment's mid-point (enough to see where an order flips;
+    # the checker samples every w/2).
+    mid = segs + 0.5
+    pos = np.concatenate([verts.astype(float), mid])
+    qxyz = np.vstack([xyz[verts], xyz[segs] + (xyz[segs + 1] - xyz[segs]) * 0.5])
+    q_path = path_of_v[np.concatenate([verts, segs])]
     skip = None if keys is None else (np.asarray(keys[0])[q_path], np.asarray(keys[1])[path_of_v[segs]])
     only = (q_path, path_of_v[segs]) if own_only else None
     if wanted is not None:
@@ -147,10 +140,7 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
             return np.zeros(0), z, np.zeros(0), np.zeros(0), np.zeros(0)
     if len(qxyz) == 0 or len(segs) == 0:
         return np.zeros(0), z, np.zeros(0), np.zeros(0), np.zeros(0)
-    if grid is None:
-        grid = SegmentGrid(xyz[segs, :2], xyz[segs + 1, :2], e)
-    if stash is not None:
-        stash["grid"] = grid
+    grid = SegmentGrid(xyz[segs, :2], xyz[segs + 1, :2], e)
     if wanted is not None:
         # A sample whose height differs from every segment its cell holds by no more than
         # `wanted` has no pair the caller looks at (|dz| <= |raw|): it is not paired at all
@@ -249,7 +239,7 @@ def split_paths(ps: PathSet, paths: np.ndarray, params: Params, band: float,
     to this |dz| (more pairs, the same cuts); stash: see interference_pairs."""
     e = interference.eps(params.w, params.tau, params.alpha_deg, ps.h)
     own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
-    v, g, dz, d, t = interference_pairs(ps, paths, params, e, own, e / 2, ident, arc,
+    v, g, dz, d, t = interference_pairs(ps, paths, params, e, own, ident, arc,
                                         keys=_fixed_keys(len(ps), n_cut), wanted=band if wanted is None else wanted,
                                         stash=stash)
     off = ps.off
@@ -342,24 +332,23 @@ def self_plough(ps: PathSet, paths: np.ndarray, params: Params, band: float) -> 
     e = interference.eps(params.w, params.tau, params.alpha_deg, ps.h)
     own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
     # Only a path's pairs with itself count here.
-    v, g, dz, _, t = interference_pairs(ps, paths, params, e, own, e / 2, sample=params.w / 2, own_only=True,
+    v, g, dz, _, t = interference_pairs(ps, paths, params, e, own, own_only=True,
                                         wanted=2 * band)
-    return _self_sums(ps, v, g, dz, t, band)
-
-
-def _self_sums(ps: PathSet, v: np.ndarray, g: np.ndarray, dz: np.ndarray, t: np.ndarray,
-               band: float) -> tuple[np.ndarray, np.ndarray]:
-    """self_plough's sums over pairs (interference_pairs' v, g, dz, t at its sampling); pairs
-    between two paths are ignored."""
     path_of_v = np.repeat(np.arange(len(ps)), np.diff(ps.off))
-    pv = path_of_v[np.floor(v).astype(np.int64)]
-    same = pv == path_of_v[g]
-    pb = g + t
-    # Forward, a sample ploughs an earlier (pb < v), higher (dz > 0) part of its own path;
+    return _self_sums(len(ps), path_of_v[np.floor(v).astype(np.int64)], path_of_v[g], v, g + t, dz, band)
+
+
+def _self_sums(n: int, pv: np.ndarray, pg: np.ndarray, qpos: np.ndarray, npos: np.ndarray, dz: np.ndarray,
+               band: float) -> tuple[np.ndarray, np.ndarray]:
+    """self_plough's sums over pairs: the sample's path and position, the neighbour point's
+    path and position (positions comparable along a path), dz. Pairs between two paths are
+    ignored."""
+    same = pv == pg
+    # Forward, a sample ploughs an earlier (npos < qpos), higher (dz > 0) part of its own path;
     # reversed, the later parts come first.
     excess = np.maximum(0.0, np.abs(dz) - 2 * band)
-    fwd = np.bincount(pv[same], (excess * (((pb < v) & (dz > 0)) | ((pb > v) & (dz < 0))))[same], len(ps))
-    bwd = np.bincount(pv[same], (excess * (((pb > v) & (dz > 0)) | ((pb < v) & (dz < 0))))[same], len(ps))
+    fwd = np.bincount(pv[same], (excess * (((npos < qpos) & (dz > 0)) | ((npos > qpos) & (dz < 0))))[same], n)
+    bwd = np.bincount(pv[same], (excess * (((npos > qpos) & (dz > 0)) | ((npos < qpos) & (dz < 0))))[same], n)
     return fwd, bwd
 
 
@@ -397,15 +386,15 @@ def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, round
     the last as separate polylines, because a cut makes new path ends whose neighbours see them.
     A cut inside a segment adds a vertex there. `fixed` paths (the untouched ones) are
     neighbours that are never cut. Returns the runs (path, a, b): pieces of path between
-    fractional vertex positions a < b of ps. With a stash, when the last pass cut nothing, its
-    pieces (runs + fixed: what constraint_edges is given), their grid and vertex pairs (paired
-    down to graph_band) are put in it for the graph."""
+    fractional vertex positions a < b of ps. With a stash, the last pass's pairs (paired down
+    to graph_band) are put in it for the graph: when it cut nothing, with its pieces (runs +
+    fixed: what constraint_edges is given); when it cut, mapped onto the runs it made."""
     runs = [(int(p), float(ps.off[p]), float(ps.off[p + 1] - 1)) for p in paths.tolist()
             if ps.off[p + 1] - ps.off[p] >= 2]
     path_of_v = np.repeat(np.arange(len(ps)), np.diff(ps.off))
     fixed_runs = _whole(ps, fixed)
     arc = _arc(ps)
-    for _ in range(rounds):
+    for r in range(rounds):
         cur, pmap = _pieces(ps, runs + fixed_runs)
         orig = path_of_v[np.clip(np.floor(pmap).astype(np.int64), 0, len(path_of_v) - 1)]
         st: dict | None = {} if stash is not None else None
@@ -417,8 +406,31 @@ def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, round
             if st is not None:
                 stash.update(st, pieces=cur)
             break
+        if st is not None and r == rounds - 1 and "pairs" in st:
+            # The last pass cut: its pairs still hold (a cut moves no bead), each end now on
+            # the final piece that holds its position.
+            stash["mapped"] = _map_pairs(st["pairs"], pmap, new_runs + fixed_runs)
         runs = new_runs
     return runs
+
+
+def _map_pairs(pairs: tuple, pmap: np.ndarray, runs: list) -> tuple:
+    """interference_pairs' (v, g, dz, d, t) on pieces whose vertices sit at pmap in ps, as
+    (sample's run, neighbour point's run, dz, the two positions in ps) for runs (path, a, b)
+    that partition those pieces' paths."""
+    v, g, dz, _, t = pairs
+
+    def at(x: np.ndarray) -> np.ndarray:
+        k = np.minimum(np.floor(x).astype(np.int64), len(pmap) - 2)
+        return pmap[k] + (pmap[k + 1] - pmap[k]) * (x - k)
+
+    qpos, npos = at(v), at(g + t)
+    ra = np.asarray([r[1] for r in runs], float)
+    o = np.argsort(ra, kind="stable")
+    # Paths occupy disjoint ranges of ps's vertices, so a position alone says which run holds
+    # it (at a cut, the run that starts there).
+    run_of = lambda x: o[np.maximum(np.searchsorted(ra[o], x + 1e-9, "right") - 1, 0)]
+    return run_of(qpos), run_of(npos), dz, qpos, npos
 
 
 def _near_paths(ps: PathSet, touched: np.ndarray, others: np.ndarray, r: float) -> np.ndarray:
@@ -602,36 +614,27 @@ def constraint_edges(pieces: PathSet, params: Params, band: float, n_touched: in
     whose two sides disagree (2-cycles, decided by the larger height difference) and each
     edge's weight (how deep the plough would be if it were violated, mm). Pieces from index
     n_touched on are untouched (flat at the layer's Z): no edge joins two of them. pre: what
-    split_all stashed for these very pieces (their grid, and their vertices' pairs down to
-    band): only the samples inside the segments are paired here. own_out: given, the pieces'
-    pairs with themselves are made too, and own_out["self"] is what self_plough(pieces, ...,
-    band) gives for the touched pieces (the same samples: no second pairing)."""
+    split_all stashed (paired down to band): the pairs of these very pieces ("pairs"), or its
+    last pass's pairs mapped onto them ("mapped", see _map_pairs); without either the pieces
+    are paired here. own_out: given, own_out["self"] is what self_plough(pieces, ..., band)
+    gives for the touched pieces, from the same pairs."""
     n = len(pieces)
-    e = interference.eps(params.w, params.tau, params.alpha_deg, pieces.h)
-    own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
-    keys = _fixed_keys(n, n_touched, same=own_out is None)
-    if pre is not None and "pairs" in pre:
-        # A sample's pairs do not depend on the other samples: the vertices' are the split's
-        # (its pairs with its own piece are dropped below, or summed for own_out).
-        pv, pg, pdz, _, pt = pre["pairs"]
-        at_v = pv == np.floor(pv)
-        v, g, dz, _, t = interference_pairs(pieces, np.arange(n), params, e, own, e / 2, sample=params.w / 2,
-                                            keys=keys, wanted=band, vertices=False, grid=pre.get("grid"))
-        v, g, dz = np.concatenate([pv[at_v], v]), np.concatenate([pg[at_v], g]), np.concatenate([pdz[at_v], dz])
-        t = np.concatenate([pt[at_v], t])
+    if pre is not None and "mapped" in pre:
+        sv, sg, dz, qpos, npos = pre["mapped"]
     else:
-        v, g, dz, _, t = interference_pairs(pieces, np.arange(n), params, e, own, e / 2, sample=params.w / 2,
-                                            keys=keys, wanted=band)
+        if pre is not None and "pairs" in pre:
+            v, g, dz, _, t = pre["pairs"]
+        else:
+            e = interference.eps(params.w, params.tau, params.alpha_deg, pieces.h)
+            own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
+            v, g, dz, _, t = interference_pairs(pieces, np.arange(n), params, e, own,
+                                                keys=_fixed_keys(n, n_touched, same=own_out is None), wanted=band)
+        path_of_v = np.repeat(np.arange(n), np.diff(pieces.off))
+        sv, sg, qpos, npos = path_of_v[np.floor(v).astype(np.int64)], path_of_v[g], v, g + t
     if own_out is not None:
-        # Pairs beyond 2 band add nothing to the sums, and the reach self_plough would use
-        # (its paths' span) holds every pair that does.
-        big = np.abs(dz) > 2 * band
-        own_out["self"] = _self_sums(pieces, v[big], g[big], dz[big], t[big], band)
-    if n == 0 or len(v) == 0:
+        own_out["self"] = _self_sums(n, sv, sg, qpos, npos, dz, band)
+    if n == 0 or len(sv) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), 0, np.zeros(0)
-    path_of_v = np.repeat(np.arange(n), np.diff(pieces.off))
-    sv = path_of_v[np.floor(v).astype(np.int64)]
-    sg = path_of_v[g]
     ok = (sv != sg) & (np.abs(dz) > band)
     sv, sg, dz = sv[ok], sg[ok], dz[ok]
     lo = np.where(dz > 0, sv, sg)
@@ -820,12 +823,8 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
                          min_len=float(cfg["min_piece"]) * params.w, graph_band=band, stash=stash)
         nT = len(runs)
         own_sp: dict = {}
-        if "pieces" in stash:
-            allp = stash["pieces"]
-            src_e, dst_e, conflicts, wts = constraint_edges(allp, params, band, nT, pre=stash, own_out=own_sp)
-        else:
-            allp, _ = _pieces(ps, runs + _whole(ps, near))
-            src_e, dst_e, conflicts, wts = constraint_edges(allp, params, band, nT, own_out=own_sp)
+        allp = stash["pieces"] if "pieces" in stash else _pieces(ps, runs + _whole(ps, near))[0]
+        src_e, dst_e, conflicts, wts = constraint_edges(allp, params, band, nT, pre=stash, own_out=own_sp)
         pieces = _head(allp, nT)
         # Untouched paths print as the slicer put them; a touched piece lower than one of them
         # goes before them all (with everything it waits on), the rest after.

@@ -692,9 +692,8 @@ def random_pathset(seed: int, n_paths: int, span: float, h: float = 0.4, roles=(
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.integers(0, 10_000), st.integers(1, 7), st.floats(0.0, 0.45), st.sampled_from([0.0, 0.01, 0.02, 0.05]),
-       st.booleans())
-def test_interference_pairs_reach_bound_keeps_every_wanted_pair(seed, n_paths, span, wanted, sampled):
+@given(st.integers(0, 10_000), st.integers(1, 7), st.floats(0.0, 0.45), st.sampled_from([0.0, 0.01, 0.02, 0.05]))
+def test_interference_pairs_reach_bound_keeps_every_wanted_pair(seed, n_paths, span, wanted):
     """With `wanted`, interference_pairs pairs within the reach the heights allow: every pair
     with |dz| > wanted is still there, with the same dz, distance and parameter, in the same
     order, as when pairing within the full eps."""
@@ -703,9 +702,8 @@ def test_interference_pairs_reach_bound_keeps_every_wanted_pair(seed, n_paths, s
     e = interference.eps(params.w, params.tau, params.alpha_deg, ps.h)
     own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
     paths = np.arange(len(ps))
-    kw = {"sample": params.w / 2} if sampled else {}
-    full = order.interference_pairs(ps, paths, params, e, own, e / 2, **kw)
-    got = order.interference_pairs(ps, paths, params, e, own, e / 2, wanted=wanted, **kw)
+    full = order.interference_pairs(ps, paths, params, e, own)
+    got = order.interference_pairs(ps, paths, params, e, own, wanted=wanted)
     keep_f = np.abs(full[2]) > wanted
     keep_g = np.abs(got[2]) > wanted
     for a, b in zip(full, got):
@@ -773,6 +771,77 @@ def test_the_graphs_own_pairs_give_what_self_plough_gives(seed, n_paths, n_fixed
             assert np.array_equal(a, b)
         f, b = own["self"]
         assert np.array_equal(f[:nT], want_f[:nT]) and np.array_equal(b[:nT], want_b[:nT])
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 10_000), st.integers(1, 7), st.floats(0.0, 0.45), st.integers(0, 6))
+def test_pairs_mapped_onto_cut_runs_land_on_the_run_holding_them(seed, n_paths, span, n_cuts):
+    """A pass's pairs, mapped onto runs that cut its pieces, name for each end the run whose
+    range holds its position in ps, on its own path; with runs that cut nothing, the mapping is
+    the pieces' own (each end on the piece its vertex belongs to)."""
+    params = Params()
+    ps = random_pathset(seed, n_paths, span)
+    runs = order._whole(ps, np.arange(len(ps)))
+    cur, pmap = order._pieces(ps, runs)
+    e = interference.eps(params.w, params.tau, params.alpha_deg, ps.h)
+    own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
+    pairs = order.interference_pairs(cur, np.arange(len(cur)), params, e, own)
+    v, g = pairs[0], pairs[1]
+    sv, sg, dz, qpos, npos = order._map_pairs(pairs, pmap, runs)
+    path_of_v = np.repeat(np.arange(len(cur)), np.diff(cur.off))
+    assert np.array_equal(sv, path_of_v[np.floor(v).astype(np.int64)])
+    assert np.array_equal(sg, path_of_v[g])
+    assert np.array_equal(dz, pairs[2])
+    rng = np.random.default_rng(seed)
+    cuts = np.sort(rng.uniform(0, max(1e-9, len(cur.xyz) - 1), n_cuts))
+    cut = order.cut_runs(runs, pmap, cur.off, cuts)
+    sv, sg, _, qpos, npos = order._map_pairs(pairs, pmap, cut)
+    ra = np.array([r[1] for r in cut])
+    rb = np.array([r[2] for r in cut])
+    rp = np.array([r[0] for r in cut])
+    path_of_ps = np.repeat(np.arange(len(ps)), np.diff(ps.off))
+    for run, x in ((sv, qpos), (sg, npos)):
+        assert np.all(ra[run] <= x + 1e-9) and np.all(x <= rb[run] + 1e-9)
+        assert np.array_equal(rp[run], path_of_ps[np.minimum(np.floor(x + 1e-9).astype(np.int64), len(path_of_ps) - 1)])
+
+
+def test_the_graph_after_a_cutting_last_pass_uses_its_pairs_mapped():
+    """When the split's last pass still cut, the graph is made from that pass's pairs mapped
+    onto the final pieces: no pairing of its own. A downhill zigzag cut twice over: the stash
+    holds mapped pairs, and the graph's edges join only pieces that are within reach, lower
+    first."""
+    params = Params()
+    zig = []
+    for k in range(8):
+        y = k * 0.45
+        zig += [(0.0, y), (6.0, y)] if k % 2 == 0 else [(6.0, y), (0.0, y)]
+    xy = np.array(zig)
+    z = 1.0 + 0.15 * (1 - xy[:, 1] / xy[:, 1].max()) + 0.05 * (xy[:, 0] / 6.0)
+    xyz = np.column_stack([xy, z])
+    n = len(xyz)
+    ps = antialias.PathSet(1.0, 0.4, np.array([0]), np.array([n]), np.array([0, n]), xyz, z - 1.0,
+                           np.full(n, 0.05), np.full(n, 1200.0), np.ones(1, bool), ["infill"], {})
+    band = 0.01
+    for rounds in (1, 2):
+        stash: dict = {}
+        runs = order.split_all(ps, np.arange(1), params, 2 * band, rounds=rounds, graph_band=band, stash=stash)
+        if "mapped" not in stash:
+            continue
+        pieces, _ = order._pieces(ps, runs)
+        calls = []
+        inner = order.interference_pairs
+        order.interference_pairs = lambda *a, **k: calls.append(1) or inner(*a, **k)
+        try:
+            src, dst, _, w = order.constraint_edges(pieces, params, band, len(runs), pre=stash)
+        finally:
+            order.interference_pairs = inner
+        assert not calls
+        assert len(src) and np.all(w > band)
+        h = np.add.reduceat(pieces.xyz[:, 2], pieces.off[:-1]) / np.diff(pieces.off)
+        assert np.mean(h[src] < h[dst]) > 0.5
+        break
+    else:
+        pytest.fail("the split's last pass never cut")
 
 
 def _spaced_numpy(cs, a, b, arc, min_len):
