@@ -245,14 +245,26 @@ def split_paths(ps: PathSet, paths: np.ndarray, params: Params, band: float,
     off = ps.off
     path_of_v = np.repeat(np.arange(len(ps)), np.diff(off))
     vi = np.floor(v).astype(np.int64)
-    turn = _turn(ps)
+    k_of = key if key is not None else path_of_v
+    return _cuts_of_pairs(v, g + t, path_of_v[vi], path_of_v[g], k_of[vi], k_of[g], dz, d,
+                          off[:-1][paths].astype(float), off[:-1].astype(float), (off[1:] - 1).astype(float),
+                          _turn(ps), band)
+
+
+def _cuts_of_pairs(qpos: np.ndarray, npos: np.ndarray, pc_v: np.ndarray, pc_g: np.ndarray, ko_v: np.ndarray,
+                   ko_g: np.ndarray, dz: np.ndarray, d: np.ndarray, starts: np.ndarray, piece_lo: np.ndarray,
+                   piece_hi: np.ndarray, turn: np.ndarray, band: float) -> np.ndarray:
+    """split_paths' cuts from pairs given by their ends: positions (a sample's, its neighbour
+    point's), pieces and original paths (keys), with dz and distance. Positions are fractional
+    vertex indices of one PathSet whose vertices have the turning angles `turn`; pieces are the
+    ranges [piece_lo, piece_hi] of it (ascending), those that may be cut starting at `starts`."""
     cuts: list[float] = []
 
     # Self-ploughing: an earlier, higher part of the same path near a later, lower one. Every
     # such interval (earlier position, later position) needs a cut inside it: greedy stabbing,
     # at a sharp turn inside the interval when there is one.
-    same = path_of_v[vi] == path_of_v[g]
-    pb = g + t
+    same = pc_v == pc_g
+    v, pb = qpos, npos
     bad = same & (((pb < v) & (dz > band)) | ((pb > v) & (dz < -band)))
     if bad.any():
         lo = np.minimum(pb[bad], v[bad])
@@ -276,15 +288,12 @@ def split_paths(ps: PathSet, paths: np.ndarray, params: Params, band: float,
     # where the self-ploughing said.
     # Each pair speaks for both of its ends: the sample's position and the neighbour's nearest
     # point (with the opposite sign), so a flip is seen along either path.
-    bnd = np.sort(np.concatenate([off[:-1][paths].astype(float), np.asarray(cuts, float)]))
+    bnd = np.sort(np.concatenate([starts, np.asarray(cuts, float)]))
     bnd = bnd[np.concatenate([[True], bnd[1:] != bnd[:-1]])]       # np.unique's, without its overhead
-    # Neighbours are told apart by original path (`key`), and pieces of one's own original
+    # Neighbours are told apart by original path (key), and pieces of one's own original
     # path by piece.
-    k_of = key if key is not None else path_of_v
-    K = int(k_of.max()) + 1 if len(k_of) else 1
-    pos = np.concatenate([v, g + t])
-    ko_v, ko_g = k_of[vi], k_of[g]
-    pc_v, pc_g = path_of_v[vi], path_of_v[g]
+    K = int(max(ko_v.max(), ko_g.max())) + 1 if len(ko_v) else 1
+    pos = np.concatenate([qpos, npos])
     same_o = ko_v == ko_g
     kk = np.concatenate([np.where(same_o, K + pc_g, ko_g), np.where(same_o, K + pc_v, ko_v)])
     own_k = np.concatenate([np.where(same_o, K + pc_v, ko_v), np.where(same_o, K + pc_g, ko_g)])
@@ -307,8 +316,8 @@ def split_paths(ps: PathSet, paths: np.ndarray, params: Params, band: float,
     c = np.asarray(sorted(set(cuts)), float)
     if len(c) == 0:
         return c
-    p = path_of_v[np.clip(np.floor(c).astype(np.int64), 0, len(path_of_v) - 1)]
-    inside = (c > off[p] + 1e-3) & (c < off[p + 1] - 1 - 1e-3)
+    p = np.maximum(np.searchsorted(piece_lo, c, "right") - 1, 0)
+    inside = (c > piece_lo[p] + 1e-3) & (c < piece_hi[p] - 1e-3)
     return c[inside]
 
 
@@ -382,9 +391,10 @@ def orient(ps: PathSet, paths: np.ndarray, params: Params, band: float,
 def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, rounds: int = 2,
               fixed: np.ndarray | None = None, min_len: float = 0.0, graph_band: float | None = None,
               stash: dict | None = None) -> list:
-    """Split until no height order flips (or `rounds` passes): each pass works on the pieces of
-    the last as separate polylines, because a cut makes new path ends whose neighbours see them.
-    A cut inside a segment adds a vertex there. `fixed` paths (the untouched ones) are
+    """Split until no height order flips (or `rounds` passes). The first pass pairs the paths;
+    each later one judges those pairs again on the pieces made so far, because pieces of one
+    path are neighbours of each other and can flip (a cut moves no bead: the pairs hold). A cut
+    inside a segment adds a vertex there. `fixed` paths (the untouched ones) are
     neighbours that are never cut. Returns the runs (path, a, b): pieces of path between
     fractional vertex positions a < b of ps. With a stash, the last pass's pairs (paired down
     to graph_band) are put in it for the graph: when it cut nothing, with its pieces (runs +
@@ -394,23 +404,40 @@ def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, round
     path_of_v = np.repeat(np.arange(len(ps)), np.diff(ps.off))
     fixed_runs = _whole(ps, fixed)
     arc = _arc(ps)
-    for r in range(rounds):
-        cur, pmap = _pieces(ps, runs + fixed_runs)
-        orig = path_of_v[np.clip(np.floor(pmap).astype(np.int64), 0, len(path_of_v) - 1)]
-        st: dict | None = {} if stash is not None else None
-        cuts = split_paths(cur, np.arange(len(cur)), params, band, key=orig, n_cut=len(runs),
-                           wanted=None if graph_band is None else min(band, graph_band), stash=st)
-        new_runs = cut_runs(runs, pmap, cur.off, cuts, arc, min_len)
-        # cut_runs hands back runs it did not cut as they were: the same count, the same runs.
-        if len(new_runs) == len(runs):
-            if st is not None:
-                stash.update(st, pieces=cur)
+    cur, pmap = _pieces(ps, runs + fixed_runs)
+    orig = path_of_v[np.clip(np.floor(pmap).astype(np.int64), 0, len(path_of_v) - 1)]
+    st: dict = {}
+    cuts = split_paths(cur, np.arange(len(cur)), params, band, key=orig, n_cut=len(runs),
+                       wanted=None if graph_band is None else min(band, graph_band), stash=st)
+    new_runs = cut_runs(runs, pmap, cur.off, cuts, arc, min_len)
+    # cut_runs hands back runs it did not cut as they were: the same count, the same runs.
+    if len(new_runs) == len(runs) or "pairs" not in st:
+        if stash is not None:
+            stash.update(st, pieces=cur)
+        return new_runs
+    # Later passes look at the first pass's pairs on the pieces it made: a cut moves no bead,
+    # and pieces of one original path are now neighbours of each other.
+    turn = _turn(ps)
+    nv = len(path_of_v)
+    runs = new_runs
+    mapped = None
+    for _ in range(rounds - 1):
+        every = runs + fixed_runs
+        sv, sg, dz, qpos, npos = mapped = _map_pairs(st["pairs"], pmap, every)
+        ra = np.asarray([r[1] for r in every], float)
+        rb = np.asarray([r[2] for r in every], float)
+        o = np.argsort(ra, kind="stable")
+        at = lambda x: path_of_v[np.minimum(np.floor(x + 1e-9).astype(np.int64), nv - 1)]
+        cuts = _cuts_of_pairs(qpos, npos, sv, sg, at(qpos), at(npos), dz, st["pairs"][3], ra[:len(runs)],
+                              ra[o], rb[o], turn, band)
+        if len(cuts):
+            run_of = o[np.maximum(np.searchsorted(ra[o], cuts, "right") - 1, 0)]
+            new_runs = _cut_runs_at(runs, cuts, run_of, arc, min_len)
+        if len(cuts) == 0 or len(new_runs) == len(runs):
             break
-        if st is not None and r == rounds - 1 and "pairs" in st:
-            # The last pass cut: its pairs still hold (a cut moves no bead), each end now on
-            # the final piece that holds its position.
-            stash["mapped"] = _map_pairs(st["pairs"], pmap, new_runs + fixed_runs)
-        runs = new_runs
+        runs, mapped = new_runs, None
+    if stash is not None:
+        stash["mapped"] = mapped if mapped is not None else _map_pairs(st["pairs"], pmap, runs + fixed_runs)
     return runs
 
 
@@ -475,7 +502,15 @@ def cut_runs(runs: list, pmap: np.ndarray, off: np.ndarray, cuts: np.ndarray,
         return runs
     k0 = np.floor(cuts).astype(np.int64)
     gpos = pmap[k0] + (pmap[np.minimum(k0 + 1, len(pmap) - 1)] - pmap[k0]) * (cuts - k0)
-    piece_of = np.repeat(np.arange(len(off) - 1), np.diff(off))[k0]
+    return _cut_runs_at(runs, gpos, np.repeat(np.arange(len(off) - 1), np.diff(off))[k0], arc, min_len)
+
+
+def _cut_runs_at(runs: list, gpos: np.ndarray, piece_of: np.ndarray, arc: np.ndarray | None,
+                 min_len: float) -> list:
+    """cut_runs with the cuts given as positions in the runs' PathSet and the run each is on
+    (cuts on a run index >= len(runs), a fixed neighbour's, are ignored)."""
+    if len(gpos) == 0:
+        return runs
     # The cuts grouped by piece, each group sorted: one sort, not a mask per run.
     o = np.lexsort((gpos, piece_of))
     g_sorted = gpos[o]

@@ -844,6 +844,32 @@ def test_the_graph_after_a_cutting_last_pass_uses_its_pairs_mapped():
         pytest.fail("the split's last pass never cut")
 
 
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 10_000), st.integers(2, 8), st.floats(0.05, 0.45))
+def test_later_split_passes_refine_the_first_from_its_pairs(seed, n_paths, span):
+    """However many passes, the split pairs once: the later passes cut the first pass's pieces
+    further from its pairs. Every boundary of one pass is a boundary of the next, and the runs
+    still cover each path end to end."""
+    params = Params()
+    ps = random_pathset(seed, n_paths, span)
+    paths = np.arange(len(ps))
+    calls = []
+    inner = order.interference_pairs
+    order.interference_pairs = lambda *a, **k: calls.append(1) or inner(*a, **k)
+    try:
+        by_rounds = [order.split_all(ps, paths, params, 0.02, rounds=r) for r in (1, 2, 3)]
+    finally:
+        order.interference_pairs = inner
+    assert len(calls) == 3
+    for fewer, more in zip(by_rounds, by_rounds[1:]):
+        ends = {(p, round(b, 9)) for p, _, b in more}
+        assert all((p, round(b, 9)) in ends for p, _, b in fewer)
+    for p in paths.tolist():
+        mine = sorted((a, b) for q, a, b in by_rounds[-1] if q == p)
+        assert mine[0][0] == ps.off[p] and mine[-1][1] == ps.off[p + 1] - 1
+        assert all(x[1] == y[0] for x, y in zip(mine, mine[1:]))
+
+
 def _spaced_numpy(cs, a, b, arc, min_len):
     """order._spaced as it was, with numpy arithmetic per value (the reference): clusters of
     cuts within min_len of their first, the middle one of each kept if both sides stay long."""
