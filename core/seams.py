@@ -123,20 +123,24 @@ def _densify(loop: np.ndarray, step: float) -> np.ndarray:
 def _model_sides(loops_open: list, loops: list) -> list[float]:
     """Per loop, +1 when the model lies left of its direction, -1 when right: a probe just left
     of its longest edge, tested against every loop at once (even-odd rule)."""
-    probes = []
-    for pts in loops_open:
-        seg = np.concatenate([pts[1:], pts[:1]]) - pts       # np.roll(pts, -1, 0), without its overhead
-        k = int(np.argmax(np.einsum("ij,ij->i", seg, seg)))
-        ln = max(float(np.linalg.norm(seg[k])), 1e-12)
-        nrm = np.array([-seg[k, 1], seg[k, 0]]) / ln
-        probes.append(pts[k] + seg[k] / 2 + nrm * 1e-3 * max(1.0, ln))
-    probes = np.asarray(probes)
-    a = np.vstack([l for l in loops])
-    # Each loop's points rolled by one (the next point, the first after the last), at once.
-    size = np.array([len(l) for l in loops])
-    nxt = np.arange(len(a)) + 1
-    nxt[np.cumsum(size) - 1] = np.cumsum(size) - size
-    b = a[nxt]
+    def rolled(ls: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every loop's points and, for each, the next one (the first after the last), at once."""
+        pts = np.vstack(ls)
+        size = np.array([len(l) for l in ls])
+        nxt = np.arange(len(pts)) + 1
+        nxt[np.cumsum(size) - 1] = np.cumsum(size) - size
+        return pts, pts[nxt], np.repeat(np.arange(len(ls)), size)
+
+    pts, nxt, loop = rolled(loops_open)
+    seg = nxt - pts
+    l2 = np.einsum("ij,ij->i", seg, seg)
+    # Each loop's longest edge (its first, on ties).
+    k = np.lexsort((np.arange(len(pts)), -l2, loop))
+    k = k[np.concatenate([[True], loop[k][1:] != loop[k][:-1]])]
+    ln = np.maximum(np.sqrt(l2[k]), 1e-12)
+    nrm = np.column_stack([-seg[k, 1], seg[k, 0]]) / ln[:, None]
+    probes = pts[k] + seg[k] / 2 + nrm * (1e-3 * np.maximum(1.0, ln))[:, None]
+    a, b, _ = rolled(loops)
     crossings = np.zeros(len(probes), np.int64)
     for c0 in range(0, len(a), 4096):
         aa, bb = a[c0:c0 + 4096], b[c0:c0 + 4096]
