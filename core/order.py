@@ -365,15 +365,21 @@ def orient(ps: PathSet, paths: np.ndarray, params: Params, band: float,
            reverse_perimeters: bool) -> tuple[PathSet, int]:
     """ps with the reversible `paths` that plough themselves less the other way round reversed
     (a copy; the same paths and source lines), and how many were."""
-    can = np.array([reversible(ps.role[p] if p < len(ps.role) else "", reverse_perimeters)
-                    for p in paths.tolist()], bool)
-    cand = paths[can]
+    cand = paths[_turnable(ps, paths, reverse_perimeters)]
     if len(cand) == 0:
         return ps, 0
     fwd, bwd = self_plough(ps, cand, params, band)
     flip = cand[bwd[cand] < fwd[cand] - 1e-9]
-    if len(flip) == 0:
-        return ps, 0
+    return (_turned(ps, flip), int(len(flip))) if len(flip) else (ps, 0)
+
+
+def _turnable(ps: PathSet, paths: np.ndarray, reverse_perimeters: bool) -> np.ndarray:
+    return np.array([reversible(ps.role[p] if p < len(ps.role) else "", reverse_perimeters)
+                     for p in paths.tolist()], bool)
+
+
+def _turned(ps: PathSet, flip: np.ndarray) -> PathSet:
+    """ps with the paths `flip` reversed (a copy)."""
     xyz, delta, e_, f = ps.xyz.copy(), ps.delta.copy(), ps.e.copy(), ps.f.copy()
     for p in flip.tolist():
         a, b = int(ps.off[p]), int(ps.off[p + 1])
@@ -383,14 +389,14 @@ def orient(ps: PathSet, paths: np.ndarray, params: Params, band: float,
         f[a + 1:b] = ps.f[a + 1:b][::-1]
         f[a] = ps.f[b - 1]
     return PathSet(ps.z, ps.h, ps.line_start, ps.line_stop, ps.off, xyz, delta, e_, f, ps.touched,
-                   ps.role, ps.stats), int(len(flip))
+                   ps.role, ps.stats)
 
 
 # ---- the height-constraint graph ----------------------------------------------------------
 
 def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, rounds: int = 2,
               fixed: np.ndarray | None = None, min_len: float = 0.0, graph_band: float | None = None,
-              stash: dict | None = None) -> list:
+              stash: dict | None = None, orient_as: tuple[np.ndarray, float] | None = None) -> list:
     """Split until no height order flips (or `rounds` passes). The first pass pairs the paths;
     each later one judges those pairs again on the pieces made so far, because pieces of one
     path are neighbours of each other and can flip (a cut moves no bead: the pairs hold). A cut
@@ -398,7 +404,11 @@ def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, round
     neighbours that are never cut. Returns the runs (path, a, b): pieces of path between
     fractional vertex positions a < b of ps. With a stash, the last pass's pairs (paired down
     to graph_band) are put in it for the graph: when it cut nothing, with its pieces (runs +
-    fixed: what constraint_edges is given); when it cut, mapped onto the runs it made."""
+    fixed: what constraint_edges is given); when it cut, mapped onto the runs it made.
+    orient_as = (which of `paths` may be reversed, orient's band): first, those that plough
+    themselves less the other way round are reversed, as orient does, judged on the first
+    pass's own pairs; when any is, the runs are of stash["ps"], the turned copy of ps, and
+    stash["reversed"] says how many were."""
     runs = [(int(p), float(ps.off[p]), float(ps.off[p + 1] - 1)) for p in paths.tolist()
             if ps.off[p + 1] - ps.off[p] >= 2]
     path_of_v = np.repeat(np.arange(len(ps)), np.diff(ps.off))
@@ -407,8 +417,15 @@ def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, round
     cur, pmap = _pieces(ps, runs + fixed_runs)
     orig = path_of_v[np.clip(np.floor(pmap).astype(np.int64), 0, len(path_of_v) - 1)]
     st: dict = {}
+    wanted = None if graph_band is None else min(band, graph_band)
     cuts = split_paths(cur, np.arange(len(cur)), params, band, key=orig, n_cut=len(runs),
-                       wanted=None if graph_band is None else min(band, graph_band), stash=st)
+                       wanted=wanted, stash=st)
+    if orient_as is not None and len(runs):
+        turned, n = _orient_from(ps, paths, params, runs, cur, st, wanted, *orient_as)
+        if n:
+            if stash is not None:
+                stash["ps"], stash["reversed"] = turned, n
+            return split_all(turned, paths, params, band, rounds, fixed, min_len, graph_band, stash)
     new_runs = cut_runs(runs, pmap, cur.off, cuts, arc, min_len)
     # cut_runs hands back runs it did not cut as they were: the same count, the same runs.
     if len(new_runs) == len(runs) or "pairs" not in st:
@@ -439,6 +456,26 @@ def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, round
     if stash is not None:
         stash["mapped"] = mapped if mapped is not None else _map_pairs(st["pairs"], pmap, runs + fixed_runs)
     return runs
+
+
+def _orient_from(ps: PathSet, paths: np.ndarray, params: Params, runs: list, cur: PathSet, st: dict,
+                 wanted: float | None, can: np.ndarray, band: float) -> tuple[PathSet, int]:
+    """orient(ps, paths[can], ...) judged on the split's first pass (pieces `cur`, the runs'
+    paths whole, and its pairs in st, paired down to `wanted`): orient's own pairing, of the
+    same samples, keeps a path's pairs with itself beyond 2 band, all of them here."""
+    if wanted is None or wanted > 2 * band:
+        return orient(ps, paths[np.asarray(can, bool)], params, band, True)
+    if "pairs" not in st:
+        return ps, 0
+    v, g, dz, _, t = st["pairs"]
+    big = np.abs(dz) > 2 * band
+    pv = np.repeat(np.arange(len(cur)), np.diff(cur.off))
+    fwd, bwd = _self_sums(len(cur), pv[np.floor(v[big]).astype(np.int64)], pv[g[big]], v[big], (g + t)[big],
+                          dz[big], band)
+    run_of = {r[0]: j for j, r in enumerate(runs)}
+    j = np.asarray([run_of[p] for p in paths[np.asarray(can, bool)].tolist() if p in run_of], np.int64)
+    flip = np.asarray([runs[k][0] for k in j[bwd[j] < fwd[j] - 1e-9].tolist()], np.int64)
+    return (_turned(ps, flip), int(len(flip))) if len(flip) else (ps, 0)
 
 
 def _map_pairs(pairs: tuple, pmap: np.ndarray, runs: list) -> tuple:
@@ -811,9 +848,7 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
     first_v = ps.xyz[ps.off[:-1], :2]
     last_v = ps.xyz[np.maximum(ps.off[1:] - 1, 0), :2]
     contour = Contour(ps, params.w)
-    # A path that ploughs itself only one way round (a zigzag going downhill) is turned round
-    # before any splitting: one reversal instead of a cut per line.
-    ps, stats["reversed"] = orient(ps, touched, params, band, bool(cfg["reverse_perimeters"]))
+    stats["reversed"] = 0
     items: list = []
     blocks = _blocks(program, a, b)
     paths_in = [np.nonzero((ps.line_start >= s) & (ps.line_start < t))[0] for s, t in blocks]
@@ -854,8 +889,13 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         un = pin[~ps.touched[pin]]
         near = _near_paths(ps, tin, un, interference.eps(params.w, params.tau, params.alpha_deg, ps.h) + params.w)
         stash: dict = {}
+        # A path that ploughs itself only one way round (a zigzag going downhill) is turned round
+        # before any splitting: one reversal instead of a cut per line.
         runs = split_all(ps, tin, params, max(2 * band, float(cfg["split_depth"])), fixed=near,
-                         min_len=float(cfg["min_piece"]) * params.w, graph_band=band, stash=stash)
+                         min_len=float(cfg["min_piece"]) * params.w, graph_band=band, stash=stash,
+                         orient_as=(_turnable(ps, tin, bool(cfg["reverse_perimeters"])), band))
+        ps = stash.pop("ps", ps)
+        stats["reversed"] += stash.pop("reversed", 0)
         nT = len(runs)
         own_sp: dict = {}
         allp = stash["pieces"] if "pieces" in stash else _pieces(ps, runs + _whole(ps, near))[0]

@@ -870,6 +870,25 @@ def test_later_split_passes_refine_the_first_from_its_pairs(seed, n_paths, span)
         assert all(x[1] == y[0] for x, y in zip(mine, mine[1:]))
 
 
+@settings(max_examples=80, deadline=None)
+@given(st.integers(0, 10_000), st.integers(1, 7), st.floats(0.0, 0.45), st.integers(0, 2**7 - 1))
+def test_the_split_orients_as_orient_does_from_its_own_pairs(seed, n_paths, span, mask):
+    """Orientation judged on the split's first pass turns the same paths as orient (which
+    pairs for itself), and the split of the turned paths is the same."""
+    params = Params()
+    ps = random_pathset(seed, n_paths, span)
+    paths = np.arange(len(ps))
+    can = np.array([(mask >> k) & 1 for k in range(len(ps))], bool)
+    band = 0.01
+    turned, n = order.orient(ps, paths[can], params, band, True)
+    want = order.split_all(turned, paths, params, 2 * band, graph_band=band)
+    stash: dict = {}
+    got = order.split_all(ps, paths, params, 2 * band, graph_band=band, stash=stash, orient_as=(can, band))
+    assert stash.get("reversed", 0) == n
+    _same_pathset(stash.get("ps", ps), turned)
+    assert got == want
+
+
 def _spaced_numpy(cs, a, b, arc, min_len):
     """order._spaced as it was, with numpy arithmetic per value (the reference): clusters of
     cuts within min_len of their first, the middle one of each kept if both sides stay long."""
