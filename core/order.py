@@ -847,7 +847,7 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         return emit.in_place_plan(ps, a, b), stats
     first_v = ps.xyz[ps.off[:-1], :2]
     last_v = ps.xyz[np.maximum(ps.off[1:] - 1, 0), :2]
-    contour = Contour(ps, params.w)
+    ps0 = ps          # the contour is the layer's as the slicer made it, paths unturned
     stats["reversed"] = 0
     items: list = []
     blocks = _blocks(program, a, b)
@@ -918,7 +918,8 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         stats["subpaths"] += int(len(sp.v0))
         first = pieces.xyz[sp.v0, :2]
         last = pieces.xyz[sp.v1, :2]
-        theta = contour.theta(np.vstack([first, last]))
+        ends = np.vstack([first, last])
+        theta = Contour(ps0, params.w, near=ends).theta(ends)
         gap_cost = np.column_stack([1 + theta[:len(first)] / (2 * math.pi), 1 + theta[len(first):] / (2 * math.pi)])
         can_rev = np.array([reversible(ps.role[p] if p < len(ps.role) else "", bool(cfg["reverse_perimeters"]))
                             for p in sp.parent.tolist()], bool)

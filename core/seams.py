@@ -13,6 +13,7 @@ import math
 import time
 from bisect import bisect_left, insort
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Callable, NamedTuple
 
 import numpy as np
@@ -31,21 +32,30 @@ _BRUTE = 128 * 128
 
 class Contour:
     """The layer's contour (external perimeters, else the convex hull), densified every w/2,
-    with the exterior angle at each of its points: built once per layer, asked for the angle
-    opening to the outside at any points (see contour_theta)."""
+    with the exterior angle at each of its points: built once, asked for the angle opening to
+    the outside at any points (see contour_theta). With `near` (points), only the loops that
+    come within 2w of one of them are built: theta at those points is the same."""
 
-    def __init__(self, ps: PathSet, w: float) -> None:
+    def __init__(self, ps: PathSet, w: float, near: np.ndarray | None = None) -> None:
         self.grid = None
-        loops = [ps.xyz[ps.path(p), :2] for p in range(len(ps))
-                 if any(k in (ps.role[p] if p < len(ps.role) else "") for k in _CONTOUR)]
+        loops = [ps.xyz[ps.path(p), :2] for p in range(len(ps)) if _is_contour(ps.role[p] if p < len(ps.role) else "")]
         loops = [l for l in loops if len(l) >= 3]
         if not loops and len(ps.xyz) >= 3:
             hull = _hull(ps.xyz[:, :2])
             if len(hull) >= 3:
                 loops = [np.vstack([hull, hull[:1]])]
+        every = loops
+        if near is not None and loops:
+            q = np.asarray(near, float).reshape(-1, 2)
+            r = 2 * w * (1 + 1e-9) + 1e-9
+            lo = np.array([l.min(axis=0) for l in loops]) - r
+            hi = np.array([l.max(axis=0) for l in loops]) + r
+            inside = ((q[None, :, :] >= lo[:, None, :]) & (q[None, :, :] <= hi[:, None, :])).all(axis=2).any(axis=1)
+            loops = [l for l, k in zip(loops, inside.tolist()) if k]
         if not loops:
             return
-        sides = np.asarray(_model_sides([l[:-1] if len(l) > 3 else l for l in loops], loops))
+        # Which side is the model's is told against every loop, built or not.
+        sides = np.asarray(_model_sides([l[:-1] if len(l) > 3 else l for l in loops], every))
         # Every loop at once: densified every w/2 (as _densify does each), the closing point of
         # a closed loop dropped, the turn at every point from its neighbours along its loop.
         size = np.array([len(l) for l in loops])
@@ -100,6 +110,11 @@ class Contour:
             first = np.concatenate([[True], qi[1:] != qi[:-1]])
             out[qi[first]] = ang[pi[first]]
         return np.clip(out, 0.0, 2 * math.pi)
+
+
+@lru_cache(maxsize=256)
+def _is_contour(role: str) -> bool:
+    return any(k in role for k in _CONTOUR)
 
 
 def contour_theta(ps: PathSet, points: np.ndarray, w: float) -> np.ndarray:

@@ -889,6 +889,21 @@ def test_the_split_orients_as_orient_does_from_its_own_pairs(seed, n_paths, span
     assert got == want
 
 
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 10_000), st.integers(1, 7), st.integers(1, 12))
+def test_a_contour_built_near_the_points_gives_their_angles(seed, n_paths, n_points):
+    """A contour built only where the asked points are (the loops within 2w of one) gives the
+    same angle at each of them as the whole layer's contour."""
+    ps = random_pathset(seed, n_paths, 0.2, roles=("external perimeter", "infill"))
+    rng = np.random.default_rng(seed + 1)
+    q = rng.uniform(-1, 7, (n_points, 2))
+    w = Params().w
+    whole = seams.Contour(ps, w).theta(q)
+    assert np.array_equal(seams.Contour(ps, w, near=q).theta(q), whole)
+    if (whole < 2 * math.pi).any():
+        assert (seams.Contour(ps, w, near=q[:0] + 100.0).theta(q) == 2 * math.pi).all()
+
+
 def _spaced_numpy(cs, a, b, arc, min_len):
     """order._spaced as it was, with numpy arithmetic per value (the reference): clusters of
     cuts within min_len of their first, the middle one of each kept if both sides stay long."""
