@@ -965,8 +965,9 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
             fs = np.vstack([first_v[un], np.where(rr, last[jj], first[jj])])
             ls = np.vstack([last_v[un], np.where(rr, first[jj], last[jj])])
             return seam_count(fs, ls, np.zeros(len(fs)), start_xy, D)[0]
-        stats["seams_after"] += seams_of(res.order)
-        stats["seams_greedy"] += seams_of(res.greedy_order)
+        after = seams_of(res.order)
+        stats["seams_after"] += after
+        stats["seams_greedy"] += after if res.greedy_order == res.order else seams_of(res.greedy_order)
         base = sum(len(x) for x in sub_ps_parts)
         part = _subset(pieces, Split(np.arange(len(pieces)), sp.v0, sp.v1, ()), res.order)
         sub_ps_parts.append(part)
