@@ -36,7 +36,7 @@ from . import emit, interference, lift
 from .antialias import Params, PathSet
 from .gcode import ARC, MOVE, Program
 from .seams import Contour, SearchResult, search, seam_count
-from .spatial import PointGrid, SegmentGrid
+from .spatial import PointGrid, SegmentGrid, stable_order
 
 DEFAULTS = {"enabled": True, "time_budget": 100, "seam_distance": 4.0,
             "reverse_perimeters": False, "plough_tolerance": 0.02, "min_piece": 2.0,
@@ -715,7 +715,7 @@ def constraint_edges(pieces: PathSet, params: Params, band: float, n_touched: in
     key = lo * n + hi
     if len(key) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), 0, np.zeros(0)
-    o = np.argsort(key, kind="stable")
+    o = stable_order(key, n * n)
     ks = key[o]
     head = np.concatenate([[True], ks[1:] != ks[:-1]])
     uk = ks[head]
@@ -744,7 +744,7 @@ def break_cycles(n: int, src: np.ndarray, dst: np.ndarray, height: np.ndarray | 
         return src, dst, 0
     w = np.ones(len(src)) if weight is None else np.asarray(weight, float)
     indeg = np.bincount(dst, minlength=n).astype(np.int64)
-    order = np.argsort(src, kind="stable")
+    order = stable_order(src, n)
     d_sorted = dst[order]
     start = np.searchsorted(src[order], np.arange(n + 1))
     alive = np.ones(len(src), bool)
