@@ -239,9 +239,14 @@ def split_paths(ps: PathSet, paths: np.ndarray, params: Params, band: float,
     to this |dz| (more pairs, the same cuts); stash: see interference_pairs."""
     e = interference.eps(params.w, params.tau, params.alpha_deg, ps.h)
     own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
-    v, g, dz, d, t = interference_pairs(ps, paths, params, e, own, ident, arc,
-                                        keys=_fixed_keys(len(ps), n_cut), wanted=band if wanted is None else wanted,
-                                        stash=stash)
+    pairs = interference_pairs(ps, paths, params, e, own, ident, arc, keys=_fixed_keys(len(ps), n_cut),
+                               wanted=band if wanted is None else wanted, stash=stash)
+    return _split_cuts(ps, paths, pairs, key, band)
+
+
+def _split_cuts(ps: PathSet, paths: np.ndarray, pairs: tuple, key: np.ndarray | None, band: float) -> np.ndarray:
+    """split_paths' cuts from the pairs interference_pairs made of these paths."""
+    v, g, dz, d, t = pairs
     off = ps.off
     path_of_v = np.repeat(np.arange(len(ps)), np.diff(off))
     vi = np.floor(v).astype(np.int64)
@@ -421,11 +426,18 @@ def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, round
     cuts = split_paths(cur, np.arange(len(cur)), params, band, key=orig, n_cut=len(runs),
                        wanted=wanted, stash=st)
     if orient_as is not None and len(runs):
-        turned, n = _orient_from(ps, paths, params, runs, cur, st, wanted, *orient_as)
-        if n:
+        turned, flip = _orient_from(ps, paths, params, runs, cur, st, wanted, *orient_as)
+        if turned is not ps:
             if stash is not None:
-                stash["ps"], stash["reversed"] = turned, n
-            return split_all(turned, paths, params, band, rounds, fixed, min_len, graph_band, stash)
+                stash["ps"], stash["reversed"] = turned, int(len(flip)) if flip is not None else 0
+            if flip is None or "pairs" not in st:
+                return split_all(turned, paths, params, band, rounds, fixed, min_len, graph_band, stash)
+            # The turned paths' pairs are the same pairs, seen from the other end.
+            run_of = {r[0]: j for j, r in enumerate(runs)}
+            st["pairs"] = _mirrored(st["pairs"], cur, np.asarray([run_of[p] for p in flip.tolist()], np.int64))
+            ps, arc = turned, _arc(turned)
+            cur = _pieces(ps, runs + fixed_runs)[0]
+            cuts = _split_cuts(cur, np.arange(len(cur)), st["pairs"], orig, band)
     new_runs = cut_runs(runs, pmap, cur.off, cuts, arc, min_len)
     # cut_runs hands back runs it did not cut as they were: the same count, the same runs.
     if len(new_runs) == len(runs) or "pairs" not in st:
@@ -459,14 +471,15 @@ def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, round
 
 
 def _orient_from(ps: PathSet, paths: np.ndarray, params: Params, runs: list, cur: PathSet, st: dict,
-                 wanted: float | None, can: np.ndarray, band: float) -> tuple[PathSet, int]:
+                 wanted: float | None, can: np.ndarray, band: float) -> tuple[PathSet, np.ndarray | None]:
     """orient(ps, paths[can], ...) judged on the split's first pass (pieces `cur`, the runs'
     paths whole, and its pairs in st, paired down to `wanted`): orient's own pairing, of the
-    same samples, keeps a path's pairs with itself beyond 2 band, all of them here."""
+    same samples, keeps a path's pairs with itself beyond 2 band, all of them here. Returns
+    the (maybe turned) PathSet and the paths turned (None: orient was asked, it does not say)."""
     if wanted is None or wanted > 2 * band:
-        return orient(ps, paths[np.asarray(can, bool)], params, band, True)
+        return orient(ps, paths[np.asarray(can, bool)], params, band, True)[0], None
     if "pairs" not in st:
-        return ps, 0
+        return ps, np.zeros(0, np.int64)
     v, g, dz, _, t = st["pairs"]
     big = np.abs(dz) > 2 * band
     pv = np.repeat(np.arange(len(cur)), np.diff(cur.off))
@@ -475,7 +488,30 @@ def _orient_from(ps: PathSet, paths: np.ndarray, params: Params, runs: list, cur
     run_of = {r[0]: j for j, r in enumerate(runs)}
     j = np.asarray([run_of[p] for p in paths[np.asarray(can, bool)].tolist() if p in run_of], np.int64)
     flip = np.asarray([runs[k][0] for k in j[bwd[j] < fwd[j] - 1e-9].tolist()], np.int64)
-    return (_turned(ps, flip), int(len(flip))) if len(flip) else (ps, 0)
+    return (_turned(ps, flip) if len(flip) else ps), flip
+
+
+def _mirrored(pairs: tuple, cur: PathSet, flip: np.ndarray) -> tuple:
+    """interference_pairs' pairs of `cur` as they are once the paths `flip` are reversed: a
+    position x on a reversed path [a, b] is at a + b - x, a segment's start g and parameter t
+    at a + b - 1 - g and 1 - t; in the order the pairing gives (vertex samples by vertex, then
+    mid-points by segment; by segment within a sample)."""
+    v, g, dz, d, t = pairs
+    off = cur.off
+    path_of_v = np.repeat(np.arange(len(cur)), np.diff(off))
+    turn = np.zeros(len(cur), bool)
+    turn[flip] = True
+    ends = off[:-1] + off[1:] - 1
+    pv, pg = path_of_v[np.floor(v).astype(np.int64)], path_of_v[g]
+    v = np.where(turn[pv], ends[pv] - v, v)
+    tg = turn[pg]
+    g, t = np.where(tg, ends[pg] - 1 - g, g), np.where(tg, 1.0 - t, t)
+    vi = np.floor(v).astype(np.int64)
+    nv = len(path_of_v)
+    segs = np.nonzero(np.concatenate([path_of_v[1:] == path_of_v[:-1], [False]]))[0]
+    rank = np.where(v == vi, vi, nv + np.searchsorted(segs, vi))
+    o = np.lexsort((g, rank))
+    return v[o], g[o], dz[o], d[o], t[o]
 
 
 def _map_pairs(pairs: tuple, pmap: np.ndarray, runs: list) -> tuple:

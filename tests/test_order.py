@@ -874,7 +874,9 @@ def test_later_split_passes_refine_the_first_from_its_pairs(seed, n_paths, span)
 @given(st.integers(0, 10_000), st.integers(1, 7), st.floats(0.0, 0.45), st.integers(0, 2**7 - 1))
 def test_the_split_orients_as_orient_does_from_its_own_pairs(seed, n_paths, span, mask):
     """Orientation judged on the split's first pass turns the same paths as orient (which
-    pairs for itself), and the split of the turned paths is the same."""
+    pairs for itself), and the split of the turned paths, from the first pass's pairs seen
+    from the other end, is the one pairing the turned paths gives (to 1e-9 of a vertex: a
+    mirrored parameter 1 - t rounds differently)."""
     params = Params()
     ps = random_pathset(seed, n_paths, span)
     paths = np.arange(len(ps))
@@ -886,7 +888,8 @@ def test_the_split_orients_as_orient_does_from_its_own_pairs(seed, n_paths, span
     got = order.split_all(ps, paths, params, 2 * band, graph_band=band, stash=stash, orient_as=(can, band))
     assert stash.get("reversed", 0) == n
     _same_pathset(stash.get("ps", ps), turned)
-    assert got == want
+    assert [r[0] for r in got] == [r[0] for r in want]
+    assert np.allclose(np.array([r[1:] for r in got]), np.array([r[1:] for r in want]), rtol=0, atol=1e-9)
 
 
 @settings(max_examples=60, deadline=None)
@@ -902,6 +905,33 @@ def test_a_contour_built_near_the_points_gives_their_angles(seed, n_paths, n_poi
     assert np.array_equal(seams.Contour(ps, w, near=q).theta(q), whole)
     if (whole < 2 * math.pi).any():
         assert (seams.Contour(ps, w, near=q[:0] + 100.0).theta(q) == 2 * math.pi).all()
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.integers(0, 10_000), st.integers(1, 7), st.floats(0.0, 0.45), st.integers(0, 2**7 - 1))
+def test_mirrored_pairs_are_the_pairs_of_the_turned_paths(seed, n_paths, span, mask):
+    """Pairs mirrored for reversed paths are the pairs a pairing of the reversed paths makes:
+    the same samples, neighbour points, height differences and distances (to rounding), each
+    sample's in the pairing's order. (At a corner both adjoining segments hold the nearest point:
+    which one names it may differ, the point does not.)"""
+    params = Params()
+    ps = random_pathset(seed, n_paths, span)
+    flip = np.array([k for k in range(len(ps)) if (mask >> k) & 1], np.int64)
+    e = interference.eps(params.w, params.tau, params.alpha_deg, ps.h)
+    own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
+    pairs = order.interference_pairs(ps, np.arange(len(ps)), params, e, own, wanted=0.005)
+    fresh = order.interference_pairs(order._turned(ps, flip), np.arange(len(ps)), params, e, own, wanted=0.005)
+    got = order._mirrored(pairs, ps, flip)
+
+    def rows(p):
+        v, g, dz, d, t = p
+        return np.column_stack([v, np.round(g + t, 7), np.round(dz, 7), np.round(d, 7)])
+
+    a, b = rows(got), rows(fresh)
+    assert len(a) == len(b)
+    assert np.array_equal(a[:, 0], b[:, 0])          # the samples, in the pairing's order
+    a, b = a[np.lexsort(a.T[::-1])], b[np.lexsort(b.T[::-1])]
+    assert np.allclose(a, b, rtol=0, atol=2e-7)
 
 
 def _spaced_numpy(cs, a, b, arc, min_len):
