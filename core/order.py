@@ -309,13 +309,12 @@ def _cuts_of_pairs(qpos: np.ndarray, npos: np.ndarray, pc_v: np.ndarray, pc_g: n
     m = (kk != own_k) & (ss != 0)
     if m.any():
         pos, kk, ss, dd, pp = pos[m], kk[m], ss[m], dd[m], pp[m]
-        # One verdict per (position, neighbour): the nearest point's.
-        o = np.lexsort((dd, kk, pos))
+        # Along each piece and neighbour, by position; one verdict per (position, neighbour):
+        # the nearest point's. (A position says its piece: one sort does both.)
+        o = np.lexsort((dd, pos, kk, pp))
         pos, kk, ss, pp = pos[o], kk[o], ss[o], pp[o]
         first = np.concatenate([[True], (pos[1:] != pos[:-1]) | (kk[1:] != kk[:-1])])
         pos, kk, ss, pp = pos[first], kk[first], ss[first], pp[first]
-        o = np.lexsort((pos, kk, pp))
-        pos, kk, ss, pp = pos[o], kk[o], ss[o], pp[o]
         flip = (pp[1:] == pp[:-1]) & (kk[1:] == kk[:-1]) & (ss[1:] != ss[:-1])
         cuts.extend(((pos[:-1][flip] + pos[1:][flip]) / 2).tolist())
     c = np.asarray(sorted(set(cuts)), float)
