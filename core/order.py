@@ -953,9 +953,6 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         stats["subpaths"] += int(len(sp.v0))
         first = pieces.xyz[sp.v0, :2]
         last = pieces.xyz[sp.v1, :2]
-        ends = np.vstack([first, last])
-        theta = Contour(ps0, params.w, near=ends).theta(ends)
-        gap_cost = np.column_stack([1 + theta[:len(first)] / (2 * math.pi), 1 + theta[len(first):] / (2 * math.pi)])
         can_rev = np.array([reversible(ps.role[p] if p < len(ps.role) else "", bool(cfg["reverse_perimeters"]))
                             for p in sp.parent.tolist()], bool)
         # The search may turn a piece round only where that does not make it plough itself.
@@ -966,6 +963,12 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         # The early group starts where the block's first extrusion would.
         fe = s + int(ext[0]) if len(ext) else s
         early_here = program.start_xyz[fe, :2]
+        ends = np.vstack([first, last])        # each piece's entry forward, then reversed
+        need = _gap_costs_needed(ends, can_rev, early, ((early_here, np.zeros((0, 2))), (here, made0)), D)
+        theta = np.full(len(ends), 2 * math.pi)
+        if need.any():
+            theta[need] = Contour(ps0, params.w, near=ends[need]).theta(ends[need])
+        gap_cost = np.column_stack([1 + theta[:len(first)] / (2 * math.pi), 1 + theta[len(first):] / (2 * math.pi)])
         # The search is bounded by a count of expansions, so the same input gives the same
         # order offline and live; the clock (what the budget has left) is only a safety net.
         share = max(0.0, deadline_share - (clock() - t_start)) / max(1, n_blocks_with)
@@ -1030,6 +1033,28 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
     # What the order could not settle is lifted: the output never ploughs.
     stats.update(lift.lift_ploughs(program, items, paths, params, float(cfg["plough_tolerance"])))
     return emit.Plan(items, paths), stats
+
+
+def _gap_costs_needed(ends: np.ndarray, can_rev: np.ndarray, early: np.ndarray, groups: tuple,
+                      D: float) -> np.ndarray:
+    """Which entries' gap costs the search can look at (ends: n forward entries, then n
+    reversed; groups: (start, points where gaps are) of the early pieces, then the rest). In a
+    group of several pieces, every allowed entry's. A piece alone: none when it may not be
+    turned (its one entry is taken whatever it costs); else both, unless one is clearly free
+    (within D of the start or of a gap already made: a cost of 0 beats any gap's)."""
+    n = len(can_rev)
+    need = np.concatenate([np.ones(n, bool), can_rev])
+    for members, (start, made) in zip((np.nonzero(early)[0], np.nonzero(~early)[0]), groups):
+        if len(members) != 1:
+            continue
+        j = int(members[0])
+        pts = ends[[j, n + j]]
+        near = np.hypot(*(pts - start).T) < D - 1e-6
+        if len(made):
+            near |= (np.hypot(pts[:, None, 0] - made[None, :, 0], pts[:, None, 1] - made[None, :, 1]) < D - 1e-6).any(axis=1)
+        if not can_rev[j] or near.any():
+            need[[j, n + j]] = False
+    return need
 
 
 def _early_pieces(nT: int, src: np.ndarray, dst: np.ndarray, w: np.ndarray, tol: float) -> tuple[np.ndarray, int]:

@@ -934,6 +934,30 @@ def test_mirrored_pairs_are_the_pairs_of_the_turned_paths(seed, n_paths, span, m
     assert np.allclose(a, b, rtol=0, atol=2e-7)
 
 
+@settings(max_examples=150, deadline=None)
+@given(st.integers(0, 10_000), st.integers(1, 4), st.booleans(), st.integers(0, 3))
+def test_gap_costs_left_unmade_never_change_the_search(seed, n, rev, n_made):
+    """The entries whose gap costs order_layer does not make (_gap_costs_needed) are never
+    looked at: the search gives the same order and expansions whatever they cost."""
+    rng = np.random.default_rng(seed)
+    D = 1.6
+    first, last = rng.uniform(0, 6, (n, 2)), rng.uniform(0, 6, (n, 2))
+    start = rng.uniform(0, 6, 2)
+    made = rng.uniform(0, 6, (n_made, 2))
+    if rng.random() < 0.4:
+        start = first[0] + rng.uniform(-1, 1, 2)            # often within D of an entry
+    can_rev = np.full(n, rev) & (rng.random(n) < 0.8)
+    gap = 1 + rng.uniform(0, 1, (n, 2))
+    early = np.zeros(n, bool)
+    need = order._gap_costs_needed(np.vstack([first, last]), can_rev, early,
+                                   ((start, np.zeros((0, 2))), (start, made)), D)
+    other = np.where(need.reshape(2, n).T, gap, 1 + rng.uniform(0, 1, (n, 2)))
+    none = np.zeros(0, np.int64)
+    a = seams.search(first, last, can_rev, gap, none, none, start, made, D, 1.0, max_expansions=600)
+    b = seams.search(first, last, can_rev, other, none, none, start, made, D, 1.0, max_expansions=600)
+    assert a.order == b.order and a.expansions == b.expansions and a.greedy_order == b.greedy_order
+
+
 def _spaced_numpy(cs, a, b, arc, min_len):
     """order._spaced as it was, with numpy arithmetic per value (the reference): clusters of
     cuts within min_len of their first, the middle one of each kept if both sides stay long."""
