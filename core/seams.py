@@ -231,24 +231,6 @@ class SearchResult:
     complete: bool         # the whole tree was searched (or pruned): the order is optimal
 
 
-def _first_by(c: np.ndarray, d: np.ndarray, nodes: np.ndarray, limit: int) -> np.ndarray:
-    """np.lexsort((nodes, d, c))[:limit] (by c, then d, then node, then position) without
-    sorting everything: only what can be among the first `limit` is sorted."""
-    if len(c) <= max(limit, 16):
-        return np.lexsort((nodes, d, c))[:limit]
-    # The first `limit` have c no larger than the limit-th smallest c; of those tied at that
-    # value, d no larger than the limit-th smallest of their d.
-    c_cut = np.partition(c, limit - 1)[limit - 1]
-    idx = np.nonzero(c <= c_cut)[0]
-    if len(idx) > limit:
-        tie = c[idx] == c_cut
-        dt = d[idx[tie]]
-        if len(dt) > limit:
-            d_cut = np.partition(dt, limit - 1)[limit - 1]
-            idx = idx[~tie | (d[idx] <= d_cut)]
-    return idx[np.lexsort((nodes[idx], d[idx], c[idx]))[:limit]]
-
-
 def _pairs(q: np.ndarray, p: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The (query, point) pairs within r, sorted by query, with |q - p|^2 of each: the pairs
     PointGrid(p, _, r).pairs(q) finds, in the same arithmetic. For a few points by brute

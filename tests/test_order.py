@@ -552,17 +552,6 @@ def test_seam_count_is_the_step_by_step_count(paths, D):
     assert got[0] == want[0] and got[1] == pytest.approx(want[1])
 
 
-@settings(max_examples=150, deadline=None)
-@given(st.lists(st.tuples(st.integers(0, 3), st.integers(0, 4), st.integers(0, 6)), min_size=1, max_size=60),
-       st.integers(1, 4))
-def test_first_by_is_lexsorts_head(rows, limit):
-    """The search's partial sort picks what a full lexsort would, ties and all."""
-    a = np.asarray(rows, float)
-    c, d, nodes = a[:, 0] / 2, a[:, 1] / 3, a[:, 2].astype(np.int64)
-    want = np.lexsort((nodes, d, c))[:limit]
-    assert seams._first_by(c, d, nodes, limit).tolist() == want.tolist()
-
-
 @pytest.mark.parametrize("name", list(SHAPES))
 def test_the_settles_batch_pairs_are_the_chunked_ones(processed, name):
     """With the rise fixed, the checker pairs a layer's samples in one batch (the lift's
