@@ -72,7 +72,7 @@ def _arc(ps: PathSet) -> np.ndarray:
     """Arc length of every vertex along its path."""
     d = np.zeros(len(ps.xyz))
     if len(ps.xyz) > 1:
-        d[1:] = np.linalg.norm(np.diff(ps.xyz[:, :2], axis=0), axis=1)
+        d[1:] = interference.xy_length(np.diff(ps.xyz[:, :2], axis=0))
     d[ps.off[:-1][np.diff(ps.off) > 0]] = 0.0
     c = np.cumsum(d)
     path_of_v = np.repeat(np.arange(len(ps)), np.diff(ps.off))
@@ -165,6 +165,7 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     # SegmentGrid's pairs come sorted by (query, segment), and segs is sorted.
     lm = interference.local_nearest(qi, si, d, t, np.where(prv_ok, si_all - 1, -1), np.where(nxt_ok, si_all + 1, -1),
                                     in_order=True)
+    lm = np.flatnonzero(lm)        # one index for every array: a mask is scanned anew per array
     qi, si, d, t = qi[lm], si[lm], d[lm], t[lm]
     g = segs[si]
     zb = xyz[g, 2] + (xyz[g + 1, 2] - xyz[g, 2]) * t
@@ -177,6 +178,7 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
         # What the caller will not look at goes before the per-pair tests below (most pairs:
         # a sample's own segment, level neighbours).
         m = np.abs(dz) > wanted
+        m = np.flatnonzero(m)
         qi, si, d, t, g, dz = qi[m], si[m], d[m], t[m], g[m], dz[m]
     # A neighbour's nearest point at its own end, seen from inside this path, measures this
     # path's slope; the end vertex itself, as a sample, sees this path at its true nearest
@@ -188,6 +190,7 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
         qpos = pos[qi[ke]]
         qv0 = np.floor(qpos).astype(np.int64)
         ok[ke] = (qpos == np.floor(qpos)) & ((qv0 == off[:-1][path_of_v[qv0]]) | (qv0 == off[1:][path_of_v[qv0]] - 1))
+        ok = np.flatnonzero(ok)
         qi, si, d, t, g, dz = qi[ok], si[ok], d[ok], t[ok], g[ok], dz[ok]
     q = pos[qi]
     if ident is None:
@@ -308,12 +311,14 @@ def _cuts_of_pairs(qpos: np.ndarray, npos: np.ndarray, pc_v: np.ndarray, pc_g: n
     pp = np.searchsorted(bnd, pos, "right") - 1
     m = (kk != own_k) & (ss != 0)
     if m.any():
+        m = np.flatnonzero(m)
         pos, kk, ss, dd, pp = pos[m], kk[m], ss[m], dd[m], pp[m]
         # Along each piece and neighbour, by position; one verdict per (position, neighbour):
         # the nearest point's. (A position says its piece: one sort does both.)
         o = np.lexsort((dd, pos, kk, pp))
         pos, kk, ss, pp = pos[o], kk[o], ss[o], pp[o]
         first = np.concatenate([[True], (pos[1:] != pos[:-1]) | (kk[1:] != kk[:-1])])
+        first = np.flatnonzero(first)
         pos, kk, ss, pp = pos[first], kk[first], ss[first], pp[first]
         flip = (pp[1:] == pp[:-1]) & (kk[1:] == kk[:-1]) & (ss[1:] != ss[:-1])
         cuts.extend(((pos[:-1][flip] + pos[1:][flip]) / 2).tolist())
