@@ -315,7 +315,7 @@ def _cuts_of_pairs(qpos: np.ndarray, npos: np.ndarray, pc_v: np.ndarray, pc_g: n
         pos, kk, ss, dd, pp = pos[m], kk[m], ss[m], dd[m], pp[m]
         # Along each piece and neighbour, by position; one verdict per (position, neighbour):
         # the nearest point's. (A position says its piece: one sort does both.)
-        o = np.lexsort((dd, pos, kk, pp))
+        o = np.lexsort((dd, pos, pp * (int(kk.max()) + 1) + kk))     # (pp, kk) as one key
         pos, kk, ss, pp = pos[o], kk[o], ss[o], pp[o]
         first = np.concatenate([[True], (pos[1:] != pos[:-1]) | (kk[1:] != kk[:-1])])
         first = np.flatnonzero(first)
