@@ -121,8 +121,8 @@ def _samples(a: np.ndarray, b: np.ndarray, step: float) -> tuple[np.ndarray, np.
     """Mid-points of pieces <= step along moves a -> b: points, move of each, parameter t."""
     ln = xy_length(b[:, :2] - a[:, :2])
     n = np.maximum(1, np.ceil(ln / step).astype(np.int64))
-    row = np.repeat(np.arange(len(a)), n)
-    k = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
+    row = (np.arange(len(a))).repeat(n)
+    k = np.arange(n.sum()) - (n.cumsum() - n).repeat(n)
     t = (k + 0.5) / n[row]
     return a[row] + (b - a)[row] * t[:, None], row, t
 
@@ -161,9 +161,9 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
     ei = np.nonzero(ext)[0]
     if len(ei) == 0:
         return res
-    path = np.cumsum(trav)[ei]                # strands: extrusions not broken by a travel
+    path = trav.cumsum()[ei]                # strands: extrusions not broken by a travel
     seg_len = xy_length(p1[ei, :2] - p0[ei, :2])
-    s0 = np.concatenate([[0.0], np.cumsum(seg_len)[:-1]])
+    s0 = np.concatenate([[0.0], seg_len.cumsum()[:-1]])
     btop = np.maximum(p0[ei, 2], p1[ei, 2])
     joined = np.concatenate([path[1:] == path[:-1], [False]])
     idx = np.arange(len(ei))
@@ -216,7 +216,7 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
                 # at the next bead along: the first bead at or after the sample is the last one
                 # wanted (no later pair decides a verdict that counts), within the chunk's beads.
                 own = qseg_of if name == "ext" else np.searchsorted(ei, line_of)
-                below = np.minimum(own + 1, np.repeat(hi_k, chunk)[:n])
+                below = np.minimum(own + 1, hi_k.repeat(chunk)[:n])
                 qi, si, d, ts = whole.closest(q[:, :2], (tau + w) / 2.0 + rise * cot + 1e-6,
                                               level=(q_low, None, bead_hi, floor - 1e-9) if level_on else None,
                                               below=below)
@@ -283,7 +283,7 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
                 arc_q = arc_of[c0 + qi]
                 arc_b = s0[si] + seg_len[si] * ts
                 keep &= ~((path[si] == path[qseg]) & (arc_q - arc_b < own_window))
-            keep = np.flatnonzero(keep)
+            keep = keep.nonzero()[0]
             qi, si, d, ts = qi[keep], si[keep], d[keep], ts[keep]
             zb = p0[ei[si], 2] + (p1[ei[si], 2] - p0[ei[si], 2]) * ts
             zt = cq[qi, 2].copy()
@@ -310,7 +310,7 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
                 uq[qe] = u
                 drop = np.zeros(len(qi), bool)
                 drop[qe[~mine]] = True
-                kept = np.flatnonzero(~drop)
+                kept = (~drop).nonzero()[0]
                 qi, si, d, zb, zt = qi[kept], si[kept], d[kept], zb[kept], zt[kept]
                 ts, uq = ts[kept], uq[kept]
             depth = zb - (zt + surface_height(d, w, tau, alpha_deg))

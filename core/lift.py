@@ -40,8 +40,8 @@ def layer_moves(program: Program, items: list, paths: PathSet) -> tuple:
     first[~is_src] = paths.off[pi] + 1
     stop[~is_src] = paths.off[pi + 1]
     cnt = np.maximum(stop - first, 0)
-    item = np.repeat(np.arange(n_it), cnt)
-    u = np.repeat(first - np.cumsum(cnt) + cnt, cnt) + np.arange(int(cnt.sum()))
+    item = (np.arange(n_it)).repeat(cnt)
+    u = (first - cnt.cumsum() + cnt).repeat(cnt) + np.arange(int(cnt.sum()))
     src_row = is_src[item]
     us = u[src_row]
     a, b = program.start_xyz[us], program.xyz[us]
@@ -60,7 +60,7 @@ def layer_moves(program: Program, items: list, paths: PathSet) -> tuple:
     p0[~src_row], p1[~src_row] = xr[up - 1], xr[up]
     ext[~src_row] = paths.e[up] > 0
     vtx[~src_row] = up
-    keep = np.flatnonzero(keep)
+    keep = keep.nonzero()[0]
     p0, p1, ext, vtx, item = p0[keep], p1[keep], ext[keep], vtx[keep], item[keep]
     if len(p0) == 0:
         return z3, z3, np.zeros(0, bool), np.zeros(0, bool), np.zeros(0, np.int64)
@@ -234,7 +234,7 @@ def _settle(program: Program, items: list, paths: PathSet, params: Params, tol: 
         # other keeps rising until the pair is mended.
         # (Marked over all pairs, not sorted: the same ascending list, each once.)
         mark = np.zeros(len(qr), bool)
-        mark[pair_of_v[np.repeat(lo - np.cumsum(n) + n, n) + np.arange(int(n.sum()))]] = True
+        mark[pair_of_v[(lo - n.cumsum() + n).repeat(n) + np.arange(int(n.sum()))]] = True
         mark[mend] = True
         active = np.nonzero(mark & fix)[0]
     else:

@@ -48,6 +48,12 @@ _OBJECT_MARK = re.compile(r"^\s*(M486\b|EXCLUDE_OBJECT_(START|END)\b|;\s*(printi
                           re.I)
 
 
+def _path_of_v(off: np.ndarray) -> np.ndarray:
+    """The path of every vertex of a PathSet with these offsets (np.repeat and np.diff as
+    ndarray arithmetic: their wrappers cost more than the work on a layer's few hundred)."""
+    return np.arange(len(off) - 1).repeat(off[1:] - off[:-1])
+
+
 @lru_cache(maxsize=1024)
 def reversible(role: str, reverse_perimeters: bool) -> bool:
     r = (role or "").lower()
@@ -73,9 +79,9 @@ def _arc(ps: PathSet) -> np.ndarray:
     d = np.zeros(len(ps.xyz))
     if len(ps.xyz) > 1:
         d[1:] = interference.xy_length(np.diff(ps.xyz[:, :2], axis=0))
-    d[ps.off[:-1][np.diff(ps.off) > 0]] = 0.0
-    c = np.cumsum(d)
-    path_of_v = np.repeat(np.arange(len(ps)), np.diff(ps.off))
+    d[ps.off[:-1][ps.off[1:] > ps.off[:-1]]] = 0.0
+    c = d.cumsum()
+    path_of_v = _path_of_v(ps.off)
     return c - c[ps.off[:-1]][path_of_v]
 
 
@@ -113,13 +119,13 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     heights the paths span (see _wanted_reach). stash: given, the pairs are also put in
     stash["pairs"] (the split hands its last pass's to the graph)."""
     off = ps.off
-    counts = np.diff(off)[paths]
+    counts = (off[1:] - off[:-1])[paths]
     z = np.zeros(0, np.int64)
     if len(paths) == 0 or counts.sum() == 0:
         return np.zeros(0), z, np.zeros(0), np.zeros(0), np.zeros(0)
     starts = off[:-1][paths]
-    verts = np.repeat(starts, counts) + (np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts))
-    path_of_v = np.repeat(np.arange(len(ps)), np.diff(off))
+    verts = starts.repeat(counts) + (np.arange(counts.sum()) - (counts.cumsum() - counts).repeat(counts))
+    path_of_v = _path_of_v(off)
     nv = len(path_of_v)
     chosen = np.zeros(nv + 1, bool)
     chosen[verts] = True
@@ -165,7 +171,7 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     # SegmentGrid's pairs come sorted by (query, segment), and segs is sorted.
     lm = interference.local_nearest(qi, si, d, t, np.where(prv_ok, si_all - 1, -1), np.where(nxt_ok, si_all + 1, -1),
                                     in_order=True)
-    lm = np.flatnonzero(lm)        # one index for every array: a mask is scanned anew per array
+    lm = lm.nonzero()[0]        # one index for every array: a mask is scanned anew per array
     qi, si, d, t = qi[lm], si[lm], d[lm], t[lm]
     g = segs[si]
     zb = xyz[g, 2] + (xyz[g + 1, 2] - xyz[g, 2]) * t
@@ -178,7 +184,7 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
         # What the caller will not look at goes before the per-pair tests below (most pairs:
         # a sample's own segment, level neighbours).
         m = np.abs(dz) > wanted
-        m = np.flatnonzero(m)
+        m = m.nonzero()[0]
         qi, si, d, t, g, dz = qi[m], si[m], d[m], t[m], g[m], dz[m]
     # A neighbour's nearest point at its own end, seen from inside this path, measures this
     # path's slope; the end vertex itself, as a sample, sees this path at its true nearest
@@ -190,7 +196,7 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
         qpos = pos[qi[ke]]
         qv0 = np.floor(qpos).astype(np.int64)
         ok[ke] = (qpos == np.floor(qpos)) & ((qv0 == off[:-1][path_of_v[qv0]]) | (qv0 == off[1:][path_of_v[qv0]] - 1))
-        ok = np.flatnonzero(ok)
+        ok = ok.nonzero()[0]
         qi, si, d, t, g, dz = qi[ok], si[ok], d[ok], t[ok], g[ok], dz[ok]
     q = pos[qi]
     if ident is None:
@@ -251,7 +257,7 @@ def _split_cuts(ps: PathSet, paths: np.ndarray, pairs: tuple, key: np.ndarray | 
     """split_paths' cuts from the pairs interference_pairs made of these paths."""
     v, g, dz, d, t = pairs
     off = ps.off
-    path_of_v = np.repeat(np.arange(len(ps)), np.diff(off))
+    path_of_v = _path_of_v(off)
     vi = np.floor(v).astype(np.int64)
     k_of = key if key is not None else path_of_v
     return _cuts_of_pairs(v, g + t, path_of_v[vi], path_of_v[g], k_of[vi], k_of[g], dz, d,
@@ -311,14 +317,14 @@ def _cuts_of_pairs(qpos: np.ndarray, npos: np.ndarray, pc_v: np.ndarray, pc_g: n
     pp = np.searchsorted(bnd, pos, "right") - 1
     m = (kk != own_k) & (ss != 0)
     if m.any():
-        m = np.flatnonzero(m)
+        m = m.nonzero()[0]
         pos, kk, ss, dd, pp = pos[m], kk[m], ss[m], dd[m], pp[m]
         # Along each piece and neighbour, by position; one verdict per (position, neighbour):
         # the nearest point's. (A position says its piece: one sort does both.)
         o = np.lexsort((dd, pos, pp * (int(kk.max()) + 1) + kk))     # (pp, kk) as one key
         pos, kk, ss, pp = pos[o], kk[o], ss[o], pp[o]
         first = np.concatenate([[True], (pos[1:] != pos[:-1]) | (kk[1:] != kk[:-1])])
-        first = np.flatnonzero(first)
+        first = first.nonzero()[0]
         pos, kk, ss, pp = pos[first], kk[first], ss[first], pp[first]
         flip = (pp[1:] == pp[:-1]) & (kk[1:] == kk[:-1]) & (ss[1:] != ss[:-1])
         cuts.extend(((pos[:-1][flip] + pos[1:][flip]) / 2).tolist())
@@ -352,7 +358,7 @@ def self_plough(ps: PathSet, paths: np.ndarray, params: Params, band: float) -> 
     # Only a path's pairs with itself count here.
     v, g, dz, _, t = interference_pairs(ps, paths, params, e, own, own_only=True,
                                         wanted=2 * band)
-    path_of_v = np.repeat(np.arange(len(ps)), np.diff(ps.off))
+    path_of_v = _path_of_v(ps.off)
     return _self_sums(len(ps), path_of_v[np.floor(v).astype(np.int64)], path_of_v[g], v, g + t, dz, band)
 
 
@@ -420,11 +426,11 @@ def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, round
     stash["reversed"] says how many were."""
     runs = [(int(p), float(ps.off[p]), float(ps.off[p + 1] - 1)) for p in paths.tolist()
             if ps.off[p + 1] - ps.off[p] >= 2]
-    path_of_v = np.repeat(np.arange(len(ps)), np.diff(ps.off))
+    path_of_v = _path_of_v(ps.off)
     fixed_runs = _whole(ps, fixed)
     arc = _arc(ps)
     cur, pmap = _pieces(ps, runs + fixed_runs)
-    orig = path_of_v[np.clip(np.floor(pmap).astype(np.int64), 0, len(path_of_v) - 1)]
+    orig = path_of_v[np.minimum(np.maximum(np.floor(pmap).astype(np.int64), 0), len(path_of_v) - 1)]
     st: dict = {}
     wanted = None if graph_band is None else min(band, graph_band)
     cuts = split_paths(cur, np.arange(len(cur)), params, band, key=orig, n_cut=len(runs),
@@ -486,7 +492,7 @@ def _orient_from(ps: PathSet, paths: np.ndarray, params: Params, runs: list, cur
         return ps, np.zeros(0, np.int64)
     v, g, dz, _, t = st["pairs"]
     big = np.abs(dz) > 2 * band
-    pv = np.repeat(np.arange(len(cur)), np.diff(cur.off))
+    pv = _path_of_v(cur.off)
     fwd, bwd = _self_sums(len(cur), pv[np.floor(v[big]).astype(np.int64)], pv[g[big]], v[big], (g + t)[big],
                           dz[big], band)
     run_of = {r[0]: j for j, r in enumerate(runs)}
@@ -502,7 +508,7 @@ def _mirrored(pairs: tuple, cur: PathSet, flip: np.ndarray) -> tuple:
     mid-points by segment; by segment within a sample)."""
     v, g, dz, d, t = pairs
     off = cur.off
-    path_of_v = np.repeat(np.arange(len(cur)), np.diff(off))
+    path_of_v = _path_of_v(off)
     turn = np.zeros(len(cur), bool)
     turn[flip] = True
     ends = off[:-1] + off[1:] - 1
@@ -542,7 +548,7 @@ def _near_paths(ps: PathSet, touched: np.ndarray, others: np.ndarray, r: float) 
     untouched neighbours the graph needs."""
     if len(others) == 0 or len(touched) == 0:
         return np.zeros(0, np.int64)
-    path_of_v = np.repeat(np.arange(len(ps)), np.diff(ps.off))
+    path_of_v = _path_of_v(ps.off)
     is_t = np.zeros(len(ps), bool)
     is_t[touched] = True
     is_o = np.zeros(len(ps), bool)
@@ -579,7 +585,7 @@ def cut_runs(runs: list, pmap: np.ndarray, off: np.ndarray, cuts: np.ndarray,
         return runs
     k0 = np.floor(cuts).astype(np.int64)
     gpos = pmap[k0] + (pmap[np.minimum(k0 + 1, len(pmap) - 1)] - pmap[k0]) * (cuts - k0)
-    return _cut_runs_at(runs, gpos, np.repeat(np.arange(len(off) - 1), np.diff(off))[k0], arc, min_len)
+    return _cut_runs_at(runs, gpos, _path_of_v(off)[k0], arc, min_len)
 
 
 def _cut_runs_at(runs: list, gpos: np.ndarray, piece_of: np.ndarray, arc: np.ndarray | None,
@@ -696,21 +702,21 @@ def _pieces(ps: PathSet, runs: list) -> tuple[PathSet, np.ndarray]:
     # Each run: its start, every whole vertex strictly inside, its end.
     inner0 = np.floor(a) + 1
     size = np.maximum(0, np.ceil(b) - inner0).astype(np.int64) + 2
-    off = np.concatenate([[0], np.cumsum(size)]).astype(np.int64)
-    run_of = np.repeat(np.arange(len(runs)), size)
+    off = np.concatenate([[0], size.cumsum()]).astype(np.int64)
+    run_of = (np.arange(len(runs))).repeat(size)
     pos = inner0[run_of] + (np.arange(int(off[-1])) - off[:-1][run_of] - 1)
     pos[off[:-1]] = a
     pos[off[1:] - 1] = b
     n = len(ps.xyz)
-    k0 = np.clip(np.floor(pos).astype(np.int64), 0, n - 1)
-    last_of_path = (ps.off[1:] - 1)[np.repeat(parent, np.diff(off))]
+    k0 = np.minimum(np.maximum(np.floor(pos).astype(np.int64), 0), n - 1)
+    last_of_path = (ps.off[1:] - 1)[parent.repeat(off[1:] - off[:-1])]
     k0 = np.minimum(k0, np.maximum(last_of_path - 1, 0))
     k1 = np.minimum(k0 + 1, n - 1)
     fr = (pos - k0)[:, None]
     xyz = ps.xyz[k0] + (ps.xyz[k1] - ps.xyz[k0]) * fr
     delta = ps.delta[k0] + (ps.delta[k1] - ps.delta[k0]) * fr[:, 0]
     prev = np.concatenate([[0.0], pos[:-1]])
-    seg = np.clip(np.floor(prev + 1e-9).astype(np.int64), 0, n - 2)
+    seg = np.minimum(np.maximum(np.floor(prev + 1e-9).astype(np.int64), 0), n - 2)
     e = ps.e[seg + 1] * (pos - prev)
     f = ps.f[seg + 1].copy()
     e[off[:-1]] = 0.0
@@ -741,7 +747,7 @@ def constraint_edges(pieces: PathSet, params: Params, band: float, n_touched: in
             own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
             v, g, dz, _, t = interference_pairs(pieces, np.arange(n), params, e, own,
                                                 keys=_fixed_keys(n, n_touched, same=own_out is None), wanted=band)
-        path_of_v = np.repeat(np.arange(n), np.diff(pieces.off))
+        path_of_v = _path_of_v(pieces.off)
         sv, sg, qpos, npos = path_of_v[np.floor(v).astype(np.int64)], path_of_v[g], v, g + t
     if own_out is not None:
         own_out["self"] = _self_sums(n, sv, sg, qpos, npos, dz, band)
@@ -848,8 +854,8 @@ def _subset(ps: PathSet, sp: Split, order: list) -> PathSet:
     rv = np.asarray([bool(r) for _, r in order], bool)
     v0, v1 = np.asarray(sp.v0, np.int64)[jj], np.asarray(sp.v1, np.int64)[jj]
     size = v1 - v0 + 1
-    off = np.concatenate([[0], np.cumsum(size)]).astype(np.int64)
-    k = np.repeat(np.arange(len(order)), size)
+    off = np.concatenate([[0], size.cumsum()]).astype(np.int64)
+    k = (np.arange(len(order))).repeat(size)
     i = np.arange(int(off[-1])) - off[:-1][k]
     r = rv[k]
     idx = np.where(r, v1[k] - i, v0[k] + i)
@@ -948,7 +954,7 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         src_e, dst_e, wts = src_e[inner], dst_e[inner], wts[inner]
         parent = np.asarray([r[0] for r in runs], np.int64)
         def height(pieces=pieces):
-            cnt = np.diff(pieces.off)
+            cnt = pieces.off[1:] - pieces.off[:-1]
             return np.add.reduceat(pieces.xyz[:, 2], pieces.off[:-1]) / np.maximum(cnt, 1)
         src_e, dst_e, released = break_cycles(len(pieces), src_e, dst_e, height, wts)
         early = _close_early(early, src_e, dst_e)

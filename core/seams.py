@@ -60,18 +60,18 @@ class Contour:
         # a closed loop dropped, the turn at every point from its neighbours along its loop.
         size = np.array([len(l) for l in loops])
         pts_in = np.vstack(loops)
-        start = np.concatenate([[0], np.cumsum(size)[:-1]])
+        start = np.concatenate([[0], size.cumsum()[:-1]])
         is_last = np.zeros(len(pts_in), bool)
         is_last[start + size - 1] = True
         a = np.nonzero(~is_last)[0]
         nseg = np.maximum(1, np.ceil(np.linalg.norm(pts_in[a + 1] - pts_in[a], axis=1) / (w / 2)).astype(np.int64))
-        seg = np.repeat(np.arange(len(a)), nseg)
-        t = (np.arange(nseg.sum()) - np.repeat(np.cumsum(nseg) - nseg, nseg)) / nseg[seg]
+        seg = (np.arange(len(a))).repeat(nseg)
+        t = (np.arange(nseg.sum()) - (nseg.cumsum() - nseg).repeat(nseg)) / nseg[seg]
         p0 = pts_in[a][seg]
         dense = p0 + (pts_in[a + 1][seg] - p0) * t[:, None]
-        loop_of_seg = np.repeat(np.arange(len(loops)), size - 1)[seg]
+        loop_of_seg = (np.arange(len(loops))).repeat(size - 1)[seg]
         n_dense = np.bincount(loop_of_seg, minlength=len(loops)) + 1
-        d_start = np.concatenate([[0], np.cumsum(n_dense)[:-1]])
+        d_start = np.concatenate([[0], n_dense.cumsum()[:-1]])
         full = np.empty((int(n_dense.sum()), 2))
         last_at = d_start + n_dense - 1
         inner = np.ones(len(full), bool)
@@ -80,8 +80,8 @@ class Contour:
         full[last_at] = pts_in[start + size - 1]
         closed = np.linalg.norm(full[d_start] - full[last_at], axis=1) < w
         m = np.where(closed & (n_dense > 3), n_dense - 1, n_dense)
-        loop_of = np.repeat(np.arange(len(loops)), m)
-        k = np.arange(int(m.sum())) - np.repeat(np.cumsum(m) - m, m)
+        loop_of = (np.arange(len(loops))).repeat(m)
+        k = np.arange(int(m.sum())) - (m.cumsum() - m).repeat(m)
         base = d_start[loop_of]
         mm = m[loop_of]
         pts = full[base + k]
@@ -130,8 +130,8 @@ def _densify(loop: np.ndarray, step: float) -> np.ndarray:
         return loop
     a, b = loop[:-1], loop[1:]
     n = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / step).astype(np.int64))
-    seg = np.repeat(np.arange(len(a)), n)
-    t = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) / n[seg]
+    seg = (np.arange(len(a))).repeat(n)
+    t = (np.arange(n.sum()) - (n.cumsum() - n).repeat(n)) / n[seg]
     return np.vstack([a[seg] + (b[seg] - a[seg]) * t[:, None], loop[-1:]])
 
 
@@ -143,8 +143,8 @@ def _model_sides(loops_open: list, loops: list) -> list[float]:
         pts = np.vstack(ls)
         size = np.array([len(l) for l in ls])
         nxt = np.arange(len(pts)) + 1
-        nxt[np.cumsum(size) - 1] = np.cumsum(size) - size
-        return pts, pts[nxt], np.repeat(np.arange(len(ls)), size)
+        nxt[size.cumsum() - 1] = size.cumsum() - size
+        return pts, pts[nxt], (np.arange(len(ls))).repeat(size)
 
     pts, nxt, loop = rolled(loops_open)
     seg = nxt - pts

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 
-_DX = np.repeat(np.arange(-1, 2), 3)
+_DX = (np.arange(-1, 2)).repeat(3)
 _DY = np.tile(np.arange(-1, 2), 3)
 
 
@@ -42,7 +42,7 @@ class PointGrid:
         key = ij[:, 0] * self.shape[1] + ij[:, 1]
         self.order = stable_order(key, self.shape[0] * self.shape[1])
         counts = np.bincount(key, minlength=self.shape[0] * self.shape[1])
-        self.starts = np.concatenate([[0], np.cumsum(counts)])
+        self.starts = np.concatenate([[0], counts.cumsum()])
 
     def __len__(self) -> int:
         return len(self.xy)
@@ -65,8 +65,8 @@ class PointGrid:
         total = int(cnt.sum())
         if total == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        qi = np.repeat(np.tile(np.arange(len(q)), 9)[ok], cnt)
-        pi = self.order[np.repeat(lo - np.cumsum(cnt) + cnt, cnt) + np.arange(total)]
+        qi = (np.tile(np.arange(len(q)), 9)[ok]).repeat(cnt)
+        pi = self.order[(lo - cnt.cumsum() + cnt).repeat(cnt) + np.arange(total)]
         d = q[qi] - self.xy[pi]
         near = np.einsum("ij,ij->i", d, d) <= r * r
         return qi[near], pi[near]
@@ -87,9 +87,9 @@ def sample_segments(a: np.ndarray, b: np.ndarray, step: float) -> tuple[np.ndarr
     b = np.asarray(b, float)
     length = np.linalg.norm(b - a, axis=1)
     n = np.maximum(1, np.ceil(length / step).astype(np.int64))
-    seg = np.repeat(np.arange(len(a)), n + 1)
-    t = np.arange((n + 1).sum()) - np.repeat(np.cumsum(n + 1) - (n + 1), n + 1)
-    t = t / np.repeat(n, n + 1)
+    seg = (np.arange(len(a))).repeat(n + 1)
+    t = np.arange((n + 1).sum()) - ((n + 1).cumsum() - (n + 1)).repeat(n + 1)
+    t = t / n.repeat(n + 1)
     pts = a[seg] + (b[seg] - a[seg]) * t[:, None]
     return pts, seg
 
@@ -136,9 +136,9 @@ class SegmentGrid:
         # (np.minimum/np.maximum: np.clip's own overhead is most of its cost on these sizes.)
         i0, i1 = np.minimum(np.maximum(i0, 0), nx - 1), np.minimum(np.maximum(i1, 0), nx - 1)
         ncol = i1 - i0 + 1
-        s = np.repeat(np.arange(S), ncol)
+        s = (np.arange(S)).repeat(ncol)
         # i0[s] + (0 .. ncol[s] - 1), in one repeat.
-        col = np.repeat(i0 - np.cumsum(ncol) + ncol, ncol) + np.arange(len(s))
+        col = (i0 - ncol.cumsum() + ncol).repeat(ncol) + np.arange(len(s))
         # The part of segment s whose X is within r of the column's strip.
         x0 = lo[0] + col * c - r
         x1 = x0 + c + 2 * r
@@ -155,8 +155,8 @@ class SegmentGrid:
         j1 = np.floor((np.maximum(y0, y1) + r - lo[1]) / c).astype(np.int64)
         j0, j1 = np.minimum(np.maximum(j0, 0), ny - 1), np.minimum(np.maximum(j1, 0), ny - 1)
         nrow = j1 - j0 + 1
-        k = np.repeat(col * ny + j0 - np.cumsum(nrow) + nrow, nrow) + np.arange(int(nrow.sum()))
-        seg = np.repeat(s, nrow)
+        k = (col * ny + j0 - nrow.cumsum() + nrow).repeat(nrow) + np.arange(int(nrow.sum()))
+        seg = s.repeat(nrow)
         # Stable: within a cell, segments stay in ascending order.
         o = stable_order(k, nx * ny)
         # (ids ascending: a cell's segments stay in ascending order.)
@@ -205,8 +205,8 @@ class SegmentGrid:
             S = len(self.a)
             b = np.minimum(np.maximum(np.asarray(below, np.int64)[qidx], 0), S)
             cnt = np.searchsorted(self._keys(), key * S + b) - lo
-        qi = np.repeat(qidx, cnt)
-        si = self.seg[np.repeat(lo - np.cumsum(cnt) + cnt, cnt) + np.arange(int(cnt.sum()))]
+        qi = qidx.repeat(cnt)
+        si = self.seg[(lo - cnt.cumsum() + cnt).repeat(cnt) + np.arange(int(cnt.sum()))]
         return qi, si
 
     def closest(self, q: np.ndarray, radius: float | None = None,
@@ -271,7 +271,7 @@ class SegmentGrid:
         np.sqrt(d, out=d)
         ok = d <= r
         # (One index for the four: a boolean mask is found anew by each, slowly when mixed.)
-        ok = np.flatnonzero(ok)
+        ok = ok.nonzero()[0]
         return qi[ok], si[ok], d[ok], t[ok]
 
     def _keys(self) -> np.ndarray:
