@@ -158,7 +158,7 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
     step = w / 2.0
     res = {"ext_samples": 0, "travel_samples": 0, "ploughs": 0, "drags": 0, "plough_max": 0.0,
            "drag_max": 0.0}
-    ei = np.nonzero(ext)[0]
+    ei = ext.nonzero()[0]
     if len(ei) == 0:
         return res
     path = trav.cumsum()[ei]                # strands: extrusions not broken by a travel
@@ -187,7 +187,7 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
     # With the reach fixed, one grid over every bead serves all the chunks.
     whole = None if rise is None else SegmentGrid(p0[ei, :2], p1[ei, :2], (tau + w) / 2.0 + rise * cot + 1e-6,
                                                   use=use)
-    passes = (("ext", qe), ("travel", np.nonzero(trav)[0])) if drags else (("ext", qe),)
+    passes = (("ext", qe), ("travel", trav.nonzero()[0])) if drags else (("ext", qe),)
     for name, rows in passes:
         key = "ploughs" if name == "ext" else "drags"
         if len(rows) == 0:
@@ -232,7 +232,7 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
                     # Queries printed before every candidate bead cannot plough one: drop them
                     # (a chunk across a layer change), and the beads their low tips let in.
                     zmin = q[c0:c1, 2].min()
-                    cand = lo + np.nonzero(btop[lo:hi] > zmin + tol)[0]
+                    cand = lo + (btop[lo:hi] > zmin + tol).nonzero()[0]
                     if len(cand) == 0:
                         break
                     skip = int(np.searchsorted(line_of[c0:c1], ei[cand[0]], "right"))
@@ -292,7 +292,7 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
             # move's own slope is not a plough), at the one sample nearest that foot.
             end = ((ts <= 1e-9) & (prev_seg[si] < 0)) | ((ts >= 1 - 1e-9) & (next_seg[si] < 0))
             if end.any():
-                qe = np.nonzero(end)[0]
+                qe = end.nonzero()[0]
                 r = rows[row_of[c0 + qi[qe]]]
                 a, b = p0[r], p1[r]
                 qpt = np.where((ts[qe] <= 1e-9)[:, None], p0[ei[si[qe]], :2], p1[ei[si[qe]], :2])
@@ -327,7 +327,7 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
             worst = np.full(len(cq), -np.inf)
             if len(qi):
                 # The pairs come sorted by query: the deepest of each run.
-                head = np.concatenate([[0], np.nonzero(qi[1:] != qi[:-1])[0] + 1])
+                head = np.concatenate([[0], (qi[1:] != qi[:-1]).nonzero()[0] + 1])
                 worst[qi[head]] = np.maximum.reduceat(depth, head)
             res[key] += int((worst > tol).sum())
             if len(depth):

@@ -65,7 +65,7 @@ def layer_moves(program: Program, items: list, paths: PathSet) -> tuple:
     if len(p0) == 0:
         return z3, z3, np.zeros(0, bool), np.zeros(0, bool), np.zeros(0, np.int64)
     # A travel where an item begins away from where the last one (with rows) ended.
-    head = np.nonzero(item[1:] != item[:-1])[0] + 1
+    head = (item[1:] != item[:-1]).nonzero()[0] + 1
     jump = head[xy_length(p0[head, :2] - p1[head - 1, :2]) > 5e-4]
     if len(jump):
         # np.insert's result, made at once: row i moves down by the jumps at or before it.
@@ -93,17 +93,17 @@ def near_rows(p0: np.ndarray, p1: np.ndarray, mine: np.ndarray, r: float) -> np.
         return keep
     lo = np.minimum(p0[:, :2], p1[:, :2])
     hi = np.maximum(p0[:, :2], p1[:, :2])
-    m_idx = np.nonzero(mine)[0]
+    m_idx = mine.nonzero()[0]
     # One box per row while they are few (a long run's box can cover the layer), else one per
     # run of consecutive rows.
     if len(m_idx) <= 1024:
         blo, bhi = lo[m_idx] - r, hi[m_idx] + r
     else:
         # Runs of mine rows are contiguous: one reduceat over them gives every run's box.
-        first = np.searchsorted(m_idx, np.nonzero(mine & np.concatenate([[True], ~mine[:-1]]))[0])
+        first = np.searchsorted(m_idx, (mine & np.concatenate([[True], ~mine[:-1]])).nonzero()[0])
         blo = np.minimum.reduceat(lo[m_idx], first, axis=0) - r
         bhi = np.maximum.reduceat(hi[m_idx], first, axis=0) + r
-    other = np.nonzero(~mine)[0]
+    other = (~mine).nonzero()[0]
     hit = _boxes_meet(lo[other], hi[other], blo, bhi, r / 4)
     keep[other[hit]] = True
     return keep
@@ -203,11 +203,11 @@ def _settle(program: Program, items: list, paths: PathSet, params: Params, tol: 
         # Nothing to mend (most layers): nothing moves, and what ploughs now is what is left.
         return int(len(_distinct(sample[over])))
     # Pairs by the vertices their bead depends on, for the worklist below.
-    pair_of_v = np.concatenate([np.nonzero(~src_b)[0]] * 2)
+    pair_of_v = np.concatenate([(~src_b).nonzero()[0]] * 2)
     v_of = np.concatenate([vb0[~src_b], vb1[~src_b]])
     o = stable_order(v_of, len(z))
     pair_of_v, v_start = pair_of_v[o], np.searchsorted(v_of[o], np.arange(len(z) + 1))
-    active = np.nonzero(fix)[0]
+    active = fix.nonzero()[0]
     for _ in range(iterations):
         # Only a lifted bead deepens a pair (a lifted tip makes it shallower): after the first
         # pass, only the pairs on the beads just lifted can plough anew.
@@ -222,7 +222,7 @@ def _settle(program: Program, items: list, paths: PathSet, params: Params, tol: 
         np.maximum.at(up, vq[mend], need)
         np.maximum.at(up, vq[mend] - 1, need)
         up = np.minimum(up, np.maximum(0.0, top - z))
-        moved = np.nonzero(up > 1e-9)[0]
+        moved = (up > 1e-9).nonzero()[0]
         if len(moved) == 0:
             break
         z += up
@@ -236,7 +236,7 @@ def _settle(program: Program, items: list, paths: PathSet, params: Params, tol: 
         mark = np.zeros(len(qr), bool)
         mark[pair_of_v[(lo - n.cumsum() + n).repeat(n) + np.arange(int(n.sum()))]] = True
         mark[mend] = True
-        active = np.nonzero(mark & fix)[0]
+        active = (mark & fix).nonzero()[0]
     else:
         return None
     return int(len(_distinct(sample[ploughing()])))

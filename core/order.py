@@ -152,7 +152,7 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
         # `wanted` has no pair the caller looks at (|dz| <= |raw|): it is not paired at all
         # (a sample's pairs never depend on another sample's).
         za, zb = xyz[segs, 2], xyz[segs + 1, 2]
-        live = np.nonzero(grid.reach_heights(qxyz[:, :2], qxyz[:, 2], za, zb) > wanted - 1e-9)[0]
+        live = (grid.reach_heights(qxyz[:, :2], qxyz[:, 2], za, zb) > wanted - 1e-9).nonzero()[0]
         sk = None if skip is None else (skip[0][live], skip[1])
         on = None if only is None else (only[0][live], only[1])
         # The same per pair: a segment within `wanted` of the sample everywhere has no pair
@@ -191,7 +191,7 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     # point, so such pairs are left to it (end against end stays).
     n_end = ((t <= 1e-9) & ~prv_ok[si]) | ((t >= 1 - 1e-9) & ~nxt_ok[si])
     ok = ~n_end
-    ke = np.nonzero(n_end)[0]
+    ke = n_end.nonzero()[0]
     if len(ke):
         qpos = pos[qi[ke]]
         qv0 = np.floor(qpos).astype(np.int64)
@@ -205,7 +205,7 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     # Only pairs on one path can be one bead (within `own` along it).
     same = ident[qv] == ident[g]
     far = ~same
-    ks = np.nonzero(same)[0]
+    ks = same.nonzero()[0]
     if len(ks):
         if arc is None:
             arc = _arc(ps)
@@ -518,7 +518,7 @@ def _mirrored(pairs: tuple, cur: PathSet, flip: np.ndarray) -> tuple:
     g, t = np.where(tg, ends[pg] - 1 - g, g), np.where(tg, 1.0 - t, t)
     vi = np.floor(v).astype(np.int64)
     nv = len(path_of_v)
-    segs = np.nonzero(np.concatenate([path_of_v[1:] == path_of_v[:-1], [False]]))[0]
+    segs = (np.concatenate([path_of_v[1:] == path_of_v[:-1], [False]])).nonzero()[0]
     rank = np.where(v == vi, vi, nv + np.searchsorted(segs, vi))
     o = np.lexsort((g, rank))
     return v[o], g[o], dz[o], d[o], t[o]
@@ -554,11 +554,11 @@ def _near_paths(ps: PathSet, touched: np.ndarray, others: np.ndarray, r: float) 
     is_o = np.zeros(len(ps), bool)
     is_o[others] = True
     tv = is_t[path_of_v]
-    ov = np.nonzero(is_o[path_of_v])[0]
+    ov = is_o[path_of_v].nonzero()[0]
     qi, _ = PointGrid(ps.xyz[tv, :2], np.ones(int(tv.sum())), r).pairs(ps.xyz[ov, :2], r)
     hit = np.zeros(len(ps), bool)
     hit[path_of_v[ov[qi]]] = True
-    return np.nonzero(hit)[0]
+    return hit.nonzero()[0]
 
 
 def _head(ps: PathSet, n: int) -> PathSet:
@@ -765,7 +765,7 @@ def constraint_edges(pieces: PathSet, params: Params, band: float, n_touched: in
     ks = key[o]
     head = np.concatenate([[True], ks[1:] != ks[:-1]])
     uk = ks[head]
-    wmax = np.maximum.reduceat(wgt[o], np.nonzero(head)[0])
+    wmax = np.maximum.reduceat(wgt[o], head.nonzero()[0])
     a, b = uk // n, uk % n
     rev = b * n + a
     j = np.minimum(np.searchsorted(uk, rev), len(uk) - 1)
@@ -795,7 +795,7 @@ def break_cycles(n: int, src: np.ndarray, dst: np.ndarray, height: np.ndarray | 
     start = np.searchsorted(src[order], np.arange(n + 1))
     alive = np.ones(len(src), bool)
     done = np.zeros(n, bool)
-    ready = [int(i) for i in np.nonzero(indeg == 0)[0]]
+    ready = [int(i) for i in (indeg == 0).nonzero()[0]]
     released = 0
     left = n
     while left:
@@ -803,7 +803,7 @@ def break_cycles(n: int, src: np.ndarray, dst: np.ndarray, height: np.ndarray | 
             live = alive & ~done[src]
             wmax = np.zeros(n)
             np.maximum.at(wmax, dst[live], w[live])
-            cand = np.nonzero(~done)[0]
+            cand = (~done).nonzero()[0]
             if callable(height):
                 height = height()
             j = int(cand[np.lexsort((cand, height[cand], wmax[cand]))[0]])
@@ -886,7 +886,7 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
     band = float(cfg["plough_tolerance"]) / 2.0
     budget = float(cfg["time_budget"]) / 1000.0
     deadline_share = 3 * budget      # safety net only: the expansion count decides
-    touched = np.nonzero(ps.touched)[0]
+    touched = ps.touched.nonzero()[0]
     stats = {"subpaths": 0, "cycles_broken": 0, "seams_before": 0, "seams_after": 0,
              "seams_greedy": 0, "edges": 0, "expansions": 0}
     if len(touched) == 0:
@@ -897,7 +897,7 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
     stats["reversed"] = 0
     items: list = []
     blocks = _blocks(program, a, b)
-    paths_in = [np.nonzero((ps.line_start >= s) & (ps.line_start < t))[0] for s, t in blocks]
+    paths_in = [((ps.line_start >= s) & (ps.line_start < t)).nonzero()[0] for s, t in blocks]
     n_blocks_with = sum(1 for pin in paths_in if ps.touched[pin].any())
     sub_ps_parts: list = []
     for (s, t), pin in zip(blocks, paths_in):
@@ -912,7 +912,7 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         stats["seams_before"] += nb
         # Source lines of the block without its touched paths; the touched ones go after the
         # block's last extrusion, where the source is never retracted.
-        ext = np.nonzero(program.extruding[s:t])[0]
+        ext = program.extruding[s:t].nonzero()[0]
         ins = s + int(ext[-1]) + 1 if len(ext) else t
         src_items: list = []
         cur = s
@@ -928,7 +928,7 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         for p in tin.tolist():
             kept[int(ps.line_start[p]) - s:int(ps.line_stop[p]) - s] = False
         kind = program.kind[s:ins]
-        moves = np.nonzero(kept & ((kind == MOVE) | (kind == ARC)))[0]
+        moves = (kept & ((kind == MOVE) | (kind == ARC))).nonzero()[0]
         here = program.xyz[s + int(moves[-1]), :2] if len(moves) else start_xy
         # Split only where either order would plough by more than the tolerance (against
         # touched and untouched neighbours); order by anything beyond half of it.
@@ -985,8 +985,8 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         share = max(0.0, deadline_share - (clock() - t_start)) / max(1, n_blocks_with)
         n_exp = int(cfg["max_expansions"]) // max(1, n_blocks_with)
         groups = []
-        for members, start_pt, made in ((np.nonzero(early)[0], early_here, np.zeros((0, 2))),
-                                        (np.nonzero(~early)[0], here, made0)):
+        for members, start_pt, made in ((early.nonzero()[0], early_here, np.zeros((0, 2))),
+                                        ((~early).nonzero()[0], here, made0)):
             if len(members) == 0:
                 groups.append(SearchResult([], 0.0, 0.0, [], 0, True))
                 continue
@@ -1055,7 +1055,7 @@ def _gap_costs_needed(ends: np.ndarray, can_rev: np.ndarray, early: np.ndarray, 
     (within D of the start or of a gap already made: a cost of 0 beats any gap's)."""
     n = len(can_rev)
     need = np.concatenate([np.ones(n, bool), can_rev])
-    for members, (start, made) in zip((np.nonzero(early)[0], np.nonzero(~early)[0]), groups):
+    for members, (start, made) in zip((early.nonzero()[0], (~early).nonzero()[0]), groups):
         if len(members) != 1:
             continue
         j = int(members[0])

@@ -63,7 +63,7 @@ class Contour:
         start = np.concatenate([[0], size.cumsum()[:-1]])
         is_last = np.zeros(len(pts_in), bool)
         is_last[start + size - 1] = True
-        a = np.nonzero(~is_last)[0]
+        a = (~is_last).nonzero()[0]
         nseg = np.maximum(1, np.ceil(np.linalg.norm(pts_in[a + 1] - pts_in[a], axis=1) / (w / 2)).astype(np.int64))
         seg = (np.arange(len(a))).repeat(nseg)
         t = (np.arange(nseg.sum()) - (nseg.cumsum() - nseg).repeat(nseg)) / nseg[seg]
@@ -193,7 +193,7 @@ def seam_count(starts: np.ndarray, ends: np.ndarray, cost_at: np.ndarray, start_
     if len(starts) == 0:
         return 0, 0.0
     prev = np.vstack([np.asarray(start_xy, float).reshape(1, 2), ends[:-1]])
-    g = np.nonzero(np.hypot(*(starts - prev).T) > D)[0]
+    g = (np.hypot(*(starts - prev).T) > D).nonzero()[0]
     if len(g) <= 1500:
         # Gap k is new unless a point of an earlier gap (its two sides) is within D of it.
         made = np.empty((2 * len(g), 2))
@@ -244,7 +244,7 @@ def _pairs(q: np.ndarray, p: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarr
     dx = q[:, 0, None] - p[None, :, 0]
     dy = q[:, 1, None] - p[None, :, 1]
     sq = dx * dx + dy * dy
-    qi, pi = np.nonzero(sq <= r * r)
+    qi, pi = (sq <= r * r).nonzero()
     return qi, pi, sq[qi, pi]
 
 
@@ -309,14 +309,14 @@ def _layer(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
         gc = np.where(allowed, gap_cost, np.inf)
         close_start = d_start <= D
         entry_ok = free | close_start
-        start_nb = np.nonzero(close_start)[0]
+        start_nb = close_start.nonzero()[0]
         start_close = start_nb.tolist()
         qi, pi, sq = _pairs(ends, ends, D if whole_rows else D * (1 + 1e-9))
         if not whole_rows:
             o = np.lexsort((start_nb, d_start[start_nb]))
             start_close = start_nb[o].tolist()
             dist = np.hypot(ex[pi] - ex[qi], ey[pi] - ey[qi])
-            c = np.nonzero(dist <= D)[0]
+            c = (dist <= D).nonzero()[0]
             c = c[np.lexsort((pi[c], dist[c], qi[c]))]
             close_at = np.searchsorted(qi[c], np.arange(2 * n + 1)).tolist()
             close_e = pi[c].tolist()

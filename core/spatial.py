@@ -68,7 +68,8 @@ class PointGrid:
         qi = (np.tile(np.arange(len(q)), 9)[ok]).repeat(cnt)
         pi = self.order[(lo - cnt.cumsum() + cnt).repeat(cnt) + np.arange(total)]
         d = q[qi] - self.xy[pi]
-        near = np.einsum("ij,ij->i", d, d) <= r * r
+        dx, dy = d[:, 0], d[:, 1]
+        near = dx * dx + dy * dy <= r * r           # einsum's sum of the two squares, without its wrapper
         return qi[near], pi[near]
 
     def max_within(self, q: np.ndarray, radius: float | None = None, default: float = -np.inf) -> np.ndarray:
@@ -114,7 +115,7 @@ class SegmentGrid:
         self.radius = float(radius)
         # Registered a hair wider than the radius: a pair at exactly r is never lost to rounding.
         r = self.radius * (1 + 1e-9) + 1e-12
-        ids = None if use is None else np.nonzero(use)[0]
+        ids = None if use is None else use.nonzero()[0]
         ra, rb = (self.a, self.b) if ids is None else (self.a[ids], self.b[ids])
         S = len(ra)
         c = max(float(cell) if cell else 0.75 * r, 1e-6)
@@ -174,7 +175,7 @@ class SegmentGrid:
             return out
         n_cells = len(self.starts) - 1
         lo_c, hi_c = np.full(n_cells, np.inf), np.full(n_cells, -np.inf)
-        filled = np.nonzero(self.starts[1:] > self.starts[:-1])[0]
+        filled = (self.starts[1:] > self.starts[:-1]).nonzero()[0]
         at = self.starts[:-1][filled]
         lo_c[filled] = np.minimum.reduceat(np.minimum(za, zb)[self.seg], at)
         hi_c[filled] = np.maximum.reduceat(np.maximum(za, zb)[self.seg], at)
@@ -194,7 +195,7 @@ class SegmentGrid:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         ij = np.floor((q - self.origin) / self.cell).astype(np.int64)
         ok = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < self.shape[0]) & (ij[:, 1] < self.shape[1])
-        qidx = np.nonzero(ok)[0]
+        qidx = ok.nonzero()[0]
         key = ij[qidx, 0] * self.shape[1] + ij[qidx, 1]
         lo = self.starts[key]
         if below is None:
