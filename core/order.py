@@ -262,16 +262,16 @@ def _split_cuts(ps: PathSet, paths: np.ndarray, pairs: tuple, key: np.ndarray | 
     k_of = key if key is not None else path_of_v
     return _cuts_of_pairs(v, g + t, path_of_v[vi], path_of_v[g], k_of[vi], k_of[g], dz, d,
                           off[:-1][paths].astype(float), off[:-1].astype(float), (off[1:] - 1).astype(float),
-                          _turn(ps), band)
+                          ps, band)
 
 
 def _cuts_of_pairs(qpos: np.ndarray, npos: np.ndarray, pc_v: np.ndarray, pc_g: np.ndarray, ko_v: np.ndarray,
                    ko_g: np.ndarray, dz: np.ndarray, d: np.ndarray, starts: np.ndarray, piece_lo: np.ndarray,
-                   piece_hi: np.ndarray, turn: np.ndarray, band: float) -> np.ndarray:
+                   piece_hi: np.ndarray, on: PathSet, band: float) -> np.ndarray:
     """split_paths' cuts from pairs given by their ends: positions (a sample's, its neighbour
     point's), pieces and original paths (keys), with dz and distance. Positions are fractional
-    vertex indices of one PathSet whose vertices have the turning angles `turn`; pieces are the
-    ranges [piece_lo, piece_hi] of it (ascending), those that may be cut starting at `starts`."""
+    vertex indices of the PathSet `on`; pieces are the ranges [piece_lo, piece_hi] of it
+    (ascending), those that may be cut starting at `starts`."""
     cuts: list[float] = []
 
     # Self-ploughing: an earlier, higher part of the same path near a later, lower one. Every
@@ -281,6 +281,7 @@ def _cuts_of_pairs(qpos: np.ndarray, npos: np.ndarray, pc_v: np.ndarray, pc_g: n
     v, pb = qpos, npos
     bad = same & (((pb < v) & (dz > band)) | ((pb > v) & (dz < -band)))
     if bad.any():
+        turn = _turn(on)
         lo = np.minimum(pb[bad], v[bad])
         hi = np.maximum(pb[bad], v[bad])
         o = np.argsort(hi, kind="stable")
@@ -428,7 +429,6 @@ def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, round
             if ps.off[p + 1] - ps.off[p] >= 2]
     path_of_v = _path_of_v(ps.off)
     fixed_runs = _whole(ps, fixed)
-    arc = _arc(ps)
     cur, pmap = _pieces(ps, runs + fixed_runs)
     orig = path_of_v[np.minimum(np.maximum(np.floor(pmap).astype(np.int64), 0), len(path_of_v) - 1)]
     st: dict = {}
@@ -445,9 +445,11 @@ def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, round
             # The turned paths' pairs are the same pairs, seen from the other end.
             run_of = {r[0]: j for j, r in enumerate(runs)}
             st["pairs"] = _mirrored(st["pairs"], cur, np.asarray([run_of[p] for p in flip.tolist()], np.int64))
-            ps, arc = turned, _arc(turned)
+            ps = turned
             cur = _pieces(ps, runs + fixed_runs)[0]
             cuts = _split_cuts(cur, np.arange(len(cur)), st["pairs"], orig, band)
+    # (Arc lengths only where there are cuts to space.)
+    arc = _arc(ps) if len(cuts) else None
     new_runs = cut_runs(runs, pmap, cur.off, cuts, arc, min_len)
     # cut_runs hands back runs it did not cut as they were: the same count, the same runs.
     if len(new_runs) == len(runs) or "pairs" not in st:
@@ -456,7 +458,6 @@ def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, round
         return new_runs
     # Later passes look at the first pass's pairs on the pieces it made: a cut moves no bead,
     # and pieces of one original path are now neighbours of each other.
-    turn = _turn(ps)
     nv = len(path_of_v)
     runs = new_runs
     mapped = None
@@ -468,7 +469,7 @@ def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, round
         o = np.argsort(ra, kind="stable")
         at = lambda x: path_of_v[np.minimum(np.floor(x + 1e-9).astype(np.int64), nv - 1)]
         cuts = _cuts_of_pairs(qpos, npos, sv, sg, at(qpos), at(npos), dz, st["pairs"][3], ra[:len(runs)],
-                              ra[o], rb[o], turn, band)
+                              ra[o], rb[o], ps, band)
         if len(cuts):
             run_of = o[np.maximum(np.searchsorted(ra[o], cuts, "right") - 1, 0)]
             new_runs = _cut_runs_at(runs, cuts, run_of, arc, min_len)
