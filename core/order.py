@@ -556,9 +556,23 @@ def _near_paths(ps: PathSet, touched: np.ndarray, others: np.ndarray, r: float) 
     is_o[others] = True
     tv = is_t[path_of_v]
     ov = is_o[path_of_v].nonzero()[0]
-    qi, _ = PointGrid(ps.xyz[tv, :2], np.ones(int(tv.sum())), r).pairs(ps.xyz[ov, :2], r)
+    txy, oxy = ps.xyz[tv, :2], ps.xyz[ov, :2]
     hit = np.zeros(len(ps), bool)
-    hit[path_of_v[ov[qi]]] = True
+    # A vertex sharing a cell r/sqrt(2) wide with a touched one is within r of it: most near
+    # paths are told so, and only the others' vertices are paired.
+    c = r / math.sqrt(2) * (1 - 1e-9)
+    lo = txy.min(axis=0)
+    tc = np.floor((txy - lo) / c).astype(np.int64)
+    oc = np.floor((oxy - lo) / c).astype(np.int64)
+    w = int(max(tc[:, 1].max(), oc[:, 1].max() if len(oc) else 0)) + 2
+    tk, ok = (tc[:, 0] + 1) * w + tc[:, 1] + 1, (oc[:, 0] + 1) * w + oc[:, 1] + 1
+    tk = np.sort(tk)
+    j = np.minimum(np.searchsorted(tk, ok), len(tk) - 1)
+    hit[path_of_v[ov[(tk[j] == ok) & (oc >= -1).all(axis=1)]]] = True
+    rest = ov[~hit[path_of_v[ov]]]
+    if len(rest):
+        qi, _ = PointGrid(txy, np.ones(len(txy)), r).pairs(ps.xyz[rest, :2], r)
+        hit[path_of_v[rest[qi]]] = True
     return hit.nonzero()[0]
 
 

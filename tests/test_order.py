@@ -947,6 +947,21 @@ def test_gap_costs_left_unmade_never_change_the_search(seed, n, rev, n_made):
     assert a.order == b.order and a.expansions == b.expansions and a.greedy_order == b.greedy_order
 
 
+@settings(max_examples=100, deadline=None)
+@given(st.integers(0, 10_000), st.integers(2, 8), st.floats(0.3, 3.0))
+def test_near_paths_are_those_with_a_vertex_within_r(seed, n_paths, r):
+    """_near_paths (a shared small cell decides most, the grid the rest) finds exactly the
+    paths with a vertex within r of a touched path's vertex."""
+    ps = random_pathset(seed, n_paths, 0.2)
+    rng = np.random.default_rng(seed)
+    touched = np.sort(rng.choice(n_paths, int(rng.integers(1, n_paths)), replace=False))
+    others = np.setdiff1d(np.arange(n_paths), touched)
+    t = np.vstack([ps.xyz[ps.path(p), :2] for p in touched])
+    want = [p for p in others.tolist()
+            if (np.hypot(*(ps.xyz[ps.path(p), None, :2] - t[None, :, :]).transpose(2, 0, 1)) <= r).any()]
+    assert order._near_paths(ps, touched, others, r).tolist() == want
+
+
 def _spaced_numpy(cs, a, b, arc, min_len):
     """order._spaced as it was, with numpy arithmetic per value (the reference): clusters of
     cuts within min_len of their first, the middle one of each kept if both sides stay long."""
