@@ -322,11 +322,8 @@ def _cuts_of_pairs(qpos: np.ndarray, npos: np.ndarray, pc_v: np.ndarray, pc_g: n
         pos, kk, ss, dd, pp = pos[m], kk[m], ss[m], dd[m], pp[m]
         # Along each piece and neighbour, by position; one verdict per (position, neighbour):
         # the nearest point's. (A position says its piece: one sort does both.)
-        o = np.lexsort((dd, pos, pp * (int(kk.max()) + 1) + kk))     # (pp, kk) as one key
+        o = _nearest_along(pos, pp * (int(kk.max()) + 1) + kk, dd)     # (pp, kk) as one key
         pos, kk, ss, pp = pos[o], kk[o], ss[o], pp[o]
-        first = np.concatenate([[True], (pos[1:] != pos[:-1]) | (kk[1:] != kk[:-1])])
-        first = first.nonzero()[0]
-        pos, kk, ss, pp = pos[first], kk[first], ss[first], pp[first]
         flip = (pp[1:] == pp[:-1]) & (kk[1:] == kk[:-1]) & (ss[1:] != ss[:-1])
         cuts.extend(((pos[:-1][flip] + pos[1:][flip]) / 2).tolist())
     c = np.asarray(sorted(set(cuts)), float)
@@ -335,6 +332,27 @@ def _cuts_of_pairs(qpos: np.ndarray, npos: np.ndarray, pc_v: np.ndarray, pc_g: n
     p = np.maximum(np.searchsorted(piece_lo, c, "right") - 1, 0)
     inside = (c > piece_lo[p] + 1e-3) & (c < piece_hi[p] - 1e-3)
     return c[inside]
+
+
+def _nearest_along(pos: np.ndarray, key: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Indices ordered by (key, pos), one per (key, pos): the least d, the first of those on
+    ties. What np.lexsort((d, pos, key)) and keeping each group's first gives, faster: numpy's
+    lexsort is slow on float keys, so a stable sort by pos, a radix sort by the integer key
+    (non-negative), and the distance looked at only where a group has several."""
+    if len(pos) > 256:
+        o = pos.argsort(kind="stable")
+        o = o[stable_order(key[o], int(key.max()) + 1)]
+    else:
+        o = np.lexsort((pos, key))
+    p, k, d = pos[o], key[o], d[o]
+    head = np.concatenate([[True], (p[1:] != p[:-1]) | (k[1:] != k[:-1])]).nonzero()[0]
+    if len(head) == len(p):
+        return o
+    group = np.zeros(len(p), np.int64)
+    group[head[1:]] = 1
+    group = group.cumsum()
+    at = (d == np.minimum.reduceat(d, head)[group]).nonzero()[0]
+    return o[at[np.searchsorted(group[at], np.arange(len(head)))]]
 
 
 def _fixed_keys(n: int, n_cut: int | None, same: bool = False) -> tuple[np.ndarray, np.ndarray] | None:

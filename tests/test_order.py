@@ -962,6 +962,20 @@ def test_near_paths_are_those_with_a_vertex_within_r(seed, n_paths, r):
     assert order._near_paths(ps, touched, others, r).tolist() == want
 
 
+@settings(max_examples=150, deadline=None)
+@given(st.integers(0, 10_000), st.sampled_from([1, 5, 40, 256, 257, 900]), st.integers(1, 30), st.integers(1, 40))
+def test_nearest_along_is_lexsorts_first_of_each_group(seed, n, n_keys, n_pos):
+    """_nearest_along = np.lexsort((d, pos, key)) keeping each (key, pos) group's first, on
+    both of its paths (small: lexsort; large: stable sort and radix), ties and all."""
+    rng = np.random.default_rng(seed)
+    pos = rng.integers(0, n_pos, n) / 2.0
+    key = rng.integers(0, n_keys, n)
+    d = rng.integers(0, 4, n) / 4.0
+    o = np.lexsort((d, pos, key))
+    first = np.concatenate([[True], (pos[o][1:] != pos[o][:-1]) | (key[o][1:] != key[o][:-1])])
+    assert order._nearest_along(pos, key, d).tolist() == o[first].tolist()
+
+
 def _spaced_numpy(cs, a, b, arc, min_len):
     """order._spaced as it was, with numpy arithmetic per value (the reference): clusters of
     cuts within min_len of their first, the middle one of each kept if both sides stay long."""
