@@ -90,12 +90,12 @@ def local_nearest(qi: np.ndarray, si: np.ndarray, d: np.ndarray, t: np.ndarray,
         keep[1:] = ~(at0[1:] & adj & (prev_seg[si[1:]] >= 0) & (d[:-1] < d[1:] - 1e-9))
         keep[:-1] &= ~(at1[:-1] & adj & (next_seg[si[:-1]] >= 0) & (d[1:] <= d[:-1] + 1e-9))
         return keep
-    o = np.argsort(key)
+    o = key.argsort()
     ks = key[o]
 
     def lookup(other: np.ndarray) -> np.ndarray:
         k2 = qi.astype(np.int64) * S + np.maximum(other, 0)
-        j = np.minimum(np.searchsorted(ks, k2), len(ks) - 1)
+        j = np.minimum(ks.searchsorted(k2), len(ks) - 1)
         found = (ks[j] == k2) & (other >= 0)
         return np.where(found, d[o[j]], np.inf)
 
@@ -201,7 +201,7 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
         if name == "ext":
             # Each sample's own segment as a bead, and where along its strand the sample is:
             # once per sample, not once per pair.
-            qseg_of = np.searchsorted(ei, line_of)
+            qseg_of = ei.searchsorted(line_of)
             arc_of = s0[qseg_of] + seg_len[qseg_of] * tq
         def _batches():
             """(c0, c1, query, bead, distance, t) of the pairs of queries q[c0:c1]: chunk by
@@ -211,11 +211,11 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
             n = len(q)
             if batch and whole is not None and len(ei) <= lookback and btop.min() > q[:, 2].max() + tol:
                 last = np.minimum(np.arange(0, n, chunk) + chunk, n) - 1
-                hi_k = np.searchsorted(ei, line_of[last])
+                hi_k = ei.searchsorted(line_of[last])
                 # A pair counts only on a bead printed before its sample, and local_nearest looks
                 # at the next bead along: the first bead at or after the sample is the last one
                 # wanted (no later pair decides a verdict that counts), within the chunk's beads.
-                own = qseg_of if name == "ext" else np.searchsorted(ei, line_of)
+                own = qseg_of if name == "ext" else ei.searchsorted(line_of)
                 below = np.minimum(own + 1, hi_k.repeat(chunk)[:n])
                 qi, si, d, ts = whole.closest(q[:, :2], (tau + w) / 2.0 + rise * cot + 1e-6,
                                               level=(q_low, None, bead_hi, floor - 1e-9) if level_on else None,
@@ -226,8 +226,8 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
             shi = np.maximum(p0[ei, :2], p1[ei, :2])
             for c_start in range(0, n, chunk):
                 c0, c1 = c_start, min(len(q), c_start + chunk)
-                hi = int(np.searchsorted(ei, line_of[c1 - 1]))
-                lo = max(0, int(np.searchsorted(ei, line_of[c0])) - lookback)
+                hi = int(ei.searchsorted(line_of[c1 - 1]))
+                lo = max(0, int(ei.searchsorted(line_of[c0])) - lookback)
                 while True:
                     # Queries printed before every candidate bead cannot plough one: drop them
                     # (a chunk across a layer change), and the beads their low tips let in.
@@ -235,7 +235,7 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
                     cand = lo + (btop[lo:hi] > zmin + tol).nonzero()[0]
                     if len(cand) == 0:
                         break
-                    skip = int(np.searchsorted(line_of[c0:c1], ei[cand[0]], "right"))
+                    skip = int(line_of[c0:c1].searchsorted(ei[cand[0]], "right"))
                     if skip == 0:
                         break
                     c0 += skip
@@ -303,7 +303,7 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
                 mine = np.abs(u - tq[c0 + qi[qe]]) <= 0.5 / n_on + 1e-9
                 if name == "ext":
                     # The foot must be this strand's nearest point, not a clamped joint.
-                    qr = np.searchsorted(ei, r)          # the query's own segment, as a bead
+                    qr = ei.searchsorted(r)          # the query's own segment, as a bead
                     mine &= ~((u >= 1 - 1e-9) & (next_seg[qr] >= 0)) & ~((u <= 1e-9) & (prev_seg[qr] >= 0))
                 d[qe] = xy_length(a[:, :2] + ab * u[:, None] - qpt)
                 zt[qe] = a[:, 2] + (b[:, 2] - a[:, 2]) * u

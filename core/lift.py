@@ -70,7 +70,7 @@ def layer_moves(program: Program, items: list, paths: PathSet) -> tuple:
     if len(jump):
         # np.insert's result, made at once: row i moves down by the jumps at or before it.
         n, m = len(p0), len(jump)
-        at = np.arange(n) + np.searchsorted(jump, np.arange(n), "right")
+        at = np.arange(n) + jump.searchsorted(np.arange(n), "right")
         ins = jump + np.arange(m)
         q0, q1 = np.empty((n + m, 3)), np.empty((n + m, 3))
         q0[at], q1[at] = p0, p1
@@ -100,7 +100,7 @@ def near_rows(p0: np.ndarray, p1: np.ndarray, mine: np.ndarray, r: float) -> np.
         blo, bhi = lo[m_idx] - r, hi[m_idx] + r
     else:
         # Runs of mine rows are contiguous: one reduceat over them gives every run's box.
-        first = np.searchsorted(m_idx, (mine & np.concatenate([[True], ~mine[:-1]])).nonzero()[0])
+        first = m_idx.searchsorted((mine & np.concatenate([[True], ~mine[:-1]])).nonzero()[0])
         blo = np.minimum.reduceat(lo[m_idx], first, axis=0) - r
         bhi = np.maximum.reduceat(hi[m_idx], first, axis=0) + r
     other = (~mine).nonzero()[0]
@@ -206,7 +206,7 @@ def _settle(program: Program, items: list, paths: PathSet, params: Params, tol: 
     pair_of_v = np.concatenate([(~src_b).nonzero()[0]] * 2)
     v_of = np.concatenate([vb0[~src_b], vb1[~src_b]])
     o = stable_order(v_of, len(z))
-    pair_of_v, v_start = pair_of_v[o], np.searchsorted(v_of[o], np.arange(len(z) + 1))
+    pair_of_v, v_start = pair_of_v[o], v_of[o].searchsorted(np.arange(len(z) + 1))
     active = fix.nonzero()[0]
     for _ in range(iterations):
         # Only a lifted bead deepens a pair (a lifted tip makes it shallower): after the first

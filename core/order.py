@@ -284,7 +284,7 @@ def _cuts_of_pairs(qpos: np.ndarray, npos: np.ndarray, pc_v: np.ndarray, pc_g: n
         turn = _turn(on)
         lo = np.minimum(pb[bad], v[bad])
         hi = np.maximum(pb[bad], v[bad])
-        o = np.argsort(hi, kind="stable")
+        o = hi.argsort(kind="stable")
         last = -np.inf
         for l_start, h_end in zip(lo[o].tolist(), hi[o].tolist()):
             if l_start < last < h_end:
@@ -315,7 +315,7 @@ def _cuts_of_pairs(qpos: np.ndarray, npos: np.ndarray, pc_v: np.ndarray, pc_g: n
     sg1 = np.where(dz > band, 1, np.where(dz < -band, -1, 0))
     ss = np.concatenate([sg1, -sg1])
     dd = np.concatenate([d, d])
-    pp = np.searchsorted(bnd, pos, "right") - 1
+    pp = bnd.searchsorted(pos, "right") - 1
     m = (kk != own_k) & (ss != 0)
     if m.any():
         m = m.nonzero()[0]
@@ -329,7 +329,7 @@ def _cuts_of_pairs(qpos: np.ndarray, npos: np.ndarray, pc_v: np.ndarray, pc_g: n
     c = np.asarray(sorted(set(cuts)), float)
     if len(c) == 0:
         return c
-    p = np.maximum(np.searchsorted(piece_lo, c, "right") - 1, 0)
+    p = np.maximum(piece_lo.searchsorted(c, "right") - 1, 0)
     inside = (c > piece_lo[p] + 1e-3) & (c < piece_hi[p] - 1e-3)
     return c[inside]
 
@@ -352,7 +352,7 @@ def _nearest_along(pos: np.ndarray, key: np.ndarray, d: np.ndarray) -> np.ndarra
     group[head[1:]] = 1
     group = group.cumsum()
     at = (d == np.minimum.reduceat(d, head)[group]).nonzero()[0]
-    return o[at[np.searchsorted(group[at], np.arange(len(head)))]]
+    return o[at[group[at].searchsorted(np.arange(len(head)))]]
 
 
 def _fixed_keys(n: int, n_cut: int | None, same: bool = False) -> tuple[np.ndarray, np.ndarray] | None:
@@ -484,12 +484,12 @@ def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, round
         sv, sg, dz, qpos, npos = mapped = _map_pairs(st["pairs"], pmap, every)
         ra = np.asarray([r[1] for r in every], float)
         rb = np.asarray([r[2] for r in every], float)
-        o = np.argsort(ra, kind="stable")
+        o = ra.argsort(kind="stable")
         at = lambda x: path_of_v[np.minimum(np.floor(x + 1e-9).astype(np.int64), nv - 1)]
         cuts = _cuts_of_pairs(qpos, npos, sv, sg, at(qpos), at(npos), dz, st["pairs"][3], ra[:len(runs)],
                               ra[o], rb[o], ps, band)
         if len(cuts):
-            run_of = o[np.maximum(np.searchsorted(ra[o], cuts, "right") - 1, 0)]
+            run_of = o[np.maximum(ra[o].searchsorted(cuts, "right") - 1, 0)]
             new_runs = _cut_runs_at(runs, cuts, run_of, arc, min_len)
         if len(cuts) == 0 or len(new_runs) == len(runs):
             break
@@ -538,7 +538,7 @@ def _mirrored(pairs: tuple, cur: PathSet, flip: np.ndarray) -> tuple:
     vi = np.floor(v).astype(np.int64)
     nv = len(path_of_v)
     segs = (np.concatenate([path_of_v[1:] == path_of_v[:-1], [False]])).nonzero()[0]
-    rank = np.where(v == vi, vi, nv + np.searchsorted(segs, vi))
+    rank = np.where(v == vi, vi, nv + segs.searchsorted(vi))
     o = np.lexsort((g, rank))
     return v[o], g[o], dz[o], d[o], t[o]
 
@@ -555,10 +555,10 @@ def _map_pairs(pairs: tuple, pmap: np.ndarray, runs: list) -> tuple:
 
     qpos, npos = at(v), at(g + t)
     ra = np.asarray([r[1] for r in runs], float)
-    o = np.argsort(ra, kind="stable")
+    o = ra.argsort(kind="stable")
     # Paths occupy disjoint ranges of ps's vertices, so a position alone says which run holds
     # it (at a cut, the run that starts there).
-    run_of = lambda x: o[np.maximum(np.searchsorted(ra[o], x + 1e-9, "right") - 1, 0)]
+    run_of = lambda x: o[np.maximum(ra[o].searchsorted(x + 1e-9, "right") - 1, 0)]
     return run_of(qpos), run_of(npos), dz, qpos, npos
 
 
@@ -585,7 +585,7 @@ def _near_paths(ps: PathSet, touched: np.ndarray, others: np.ndarray, r: float) 
     w = int(max(tc[:, 1].max(), oc[:, 1].max() if len(oc) else 0)) + 2
     tk, ok = (tc[:, 0] + 1) * w + tc[:, 1] + 1, (oc[:, 0] + 1) * w + oc[:, 1] + 1
     tk = np.sort(tk)
-    j = np.minimum(np.searchsorted(tk, ok), len(tk) - 1)
+    j = np.minimum(tk.searchsorted(ok), len(tk) - 1)
     hit[path_of_v[ov[(tk[j] == ok) & (oc >= -1).all(axis=1)]]] = True
     rest = ov[~hit[path_of_v[ov]]]
     if len(rest):
@@ -630,7 +630,7 @@ def _cut_runs_at(runs: list, gpos: np.ndarray, piece_of: np.ndarray, arc: np.nda
     # The cuts grouped by piece, each group sorted: one sort, not a mask per run.
     o = np.lexsort((gpos, piece_of))
     g_sorted = gpos[o]
-    bounds = np.searchsorted(piece_of[o], np.arange(len(runs) + 1)).tolist()
+    bounds = piece_of[o].searchsorted(np.arange(len(runs) + 1)).tolist()
     out = []
     for j, (p, a, b) in enumerate(runs):
         if bounds[j] == bounds[j + 1]:
@@ -801,7 +801,7 @@ def constraint_edges(pieces: PathSet, params: Params, band: float, n_touched: in
     wmax = np.maximum.reduceat(wgt[o], head.nonzero()[0])
     a, b = uk // n, uk % n
     rev = b * n + a
-    j = np.minimum(np.searchsorted(uk, rev), len(uk) - 1)
+    j = np.minimum(uk.searchsorted(rev), len(uk) - 1)
     has_rev = uk[j] == rev
     w_rev = np.where(has_rev, wmax[j], 0.0)
     win = (wmax > w_rev) | ((wmax == w_rev) & (a < b))
@@ -825,7 +825,7 @@ def break_cycles(n: int, src: np.ndarray, dst: np.ndarray, height: np.ndarray | 
     indeg = np.bincount(dst, minlength=n).astype(np.int64)
     order = stable_order(src, n)
     d_sorted = dst[order]
-    start = np.searchsorted(src[order], np.arange(n + 1))
+    start = src[order].searchsorted(np.arange(n + 1))
     alive = np.ones(len(src), bool)
     done = np.zeros(n, bool)
     ready = [int(i) for i in (indeg == 0).nonzero()[0]]

@@ -237,7 +237,7 @@ def _pairs(q: np.ndarray, p: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarr
     force, without the grid's two dozen numpy calls."""
     if len(q) * len(p) > _BRUTE:
         qi, pi = PointGrid(p, np.zeros(len(p)), r).pairs(q)
-        o = np.argsort(qi, kind="stable")
+        o = qi.argsort(kind="stable")
         qi, pi = qi[o], pi[o]
         d = q[qi] - p[pi]
         return qi, pi, np.einsum("ij,ij->i", d, d)
@@ -318,13 +318,13 @@ def _layer(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
             dist = np.hypot(ex[pi] - ex[qi], ey[pi] - ey[qi])
             c = (dist <= D).nonzero()[0]
             c = c[np.lexsort((pi[c], dist[c], qi[c]))]
-            close_at = np.searchsorted(qi[c], np.arange(2 * n + 1)).tolist()
+            close_at = qi[c].searchsorted(np.arange(2 * n + 1)).tolist()
             close_e = pi[c].tolist()
         # The pairs within D as PointGrid finds them: a gap frees its ends' neighbourhoods;
         # pairs between different nodes are the matches left to make.
         nb = sq <= D * D
         qi, pi = qi[nb], pi[nb]
-        nb_start = np.searchsorted(qi, np.arange(2 * n + 1)).tolist()
+        nb_start = qi.searchsorted(np.arange(2 * n + 1)).tolist()
         pi_l = pi.tolist()
         nbrs = [pi_l[nb_start[k]:nb_start[k + 1]] for k in range(2 * n)]
         other = (qi >> 1) != (pi >> 1)
@@ -345,8 +345,8 @@ def _layer(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
         base = np.where(free, 0.0, gc.reshape(-1)).tolist()
         ent = [(2 * j, 2 * j + 1) if r else (2 * j,) for j, r in enumerate(np.asarray(can_rev, bool).tolist())]
     if len(src):
-        succ_order = np.argsort(src, kind="stable")
-        s_start = np.searchsorted(src[succ_order], np.arange(n + 1)).tolist()
+        succ_order = src.argsort(kind="stable")
+        s_start = src[succ_order].searchsorted(np.arange(n + 1)).tolist()
         d_sorted = dst[succ_order].tolist()
         succ = [d_sorted[s_start[i]:s_start[i + 1]] for i in range(n)]
         indeg = np.bincount(dst, minlength=n).tolist()

@@ -17,11 +17,11 @@ def stable_order(key: np.ndarray, n: int) -> np.ndarray:
     """np.argsort(key, kind="stable") for integers in [0, n): on 16-bit keys numpy sorts by
     radix, several times faster than its merge sort on int64 (two passes below 2**32)."""
     if n <= 1 << 16:
-        return np.argsort(key.astype(np.uint16), kind="stable")
+        return (key.astype(np.uint16)).argsort(kind="stable")
     if n <= 1 << 32:
-        o = np.argsort((key & 0xFFFF).astype(np.uint16), kind="stable")
-        return o[np.argsort((key[o] >> 16).astype(np.uint16), kind="stable")]
-    return np.argsort(key, kind="stable")
+        o = ((key & 0xFFFF).astype(np.uint16)).argsort(kind="stable")
+        return o[((key[o] >> 16).astype(np.uint16)).argsort(kind="stable")]
+    return key.argsort(kind="stable")
 
 
 class PointGrid:
@@ -205,7 +205,7 @@ class SegmentGrid:
             # registry: one search finds where each query's own cell passes its bound.
             S = len(self.a)
             b = np.minimum(np.maximum(np.asarray(below, np.int64)[qidx], 0), S)
-            cnt = np.searchsorted(self._keys(), key * S + b) - lo
+            cnt = (self._keys()).searchsorted(key * S + b) - lo
         qi = qidx.repeat(cnt)
         si = self.seg[(lo - cnt.cumsum() + cnt).repeat(cnt) + np.arange(int(cnt.sum()))]
         return qi, si
