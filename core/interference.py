@@ -298,7 +298,7 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
                 qpt = np.where((ts[qe] <= 1e-9)[:, None], p0[ei[si[qe]], :2], p1[ei[si[qe]], :2])
                 ab = b[:, :2] - a[:, :2]
                 l2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-18)
-                u = np.clip(np.einsum("ij,ij->i", qpt - a[:, :2], ab) / l2, 0.0, 1.0)
+                u = np.minimum(np.maximum(np.einsum("ij,ij->i", qpt - a[:, :2], ab) / l2, 0.0), 1.0)
                 n_on = np.maximum(1, np.ceil(np.sqrt(l2) / step))
                 mine = np.abs(u - tq[c0 + qi[qe]]) <= 0.5 / n_on + 1e-9
                 if name == "ext":

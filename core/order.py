@@ -135,7 +135,7 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     # the checker samples every w/2).
     mid = segs + 0.5
     pos = np.concatenate([verts.astype(float), mid])
-    qxyz = np.vstack([xyz[verts], xyz[segs] + (xyz[segs + 1] - xyz[segs]) * 0.5])
+    qxyz = np.concatenate([xyz[verts], xyz[segs] + (xyz[segs + 1] - xyz[segs]) * 0.5])
     q_path = path_of_v[np.concatenate([verts, segs])]
     skip = None if keys is None else (np.asarray(keys[0])[q_path], np.asarray(keys[1])[path_of_v[segs]])
     only = (q_path, path_of_v[segs]) if own_only else None
@@ -1003,11 +1003,11 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         if can_rev.any():
             f_sp, b_sp = (x[:nT] for x in own_sp["self"])
             can_rev &= b_sp <= f_sp + 1e-9
-        made0 = np.vstack([first_v[un], last_v[un]]) if len(un) else np.zeros((0, 2))
+        made0 = np.concatenate([first_v[un], last_v[un]]) if len(un) else np.zeros((0, 2))
         # The early group starts where the block's first extrusion would.
         fe = s + int(ext[0]) if len(ext) else s
         early_here = program.start_xyz[fe, :2]
-        ends = np.vstack([first, last])        # each piece's entry forward, then reversed
+        ends = np.concatenate([first, last])        # each piece's entry forward, then reversed
         need = _gap_costs_needed(ends, can_rev, early, ((early_here, np.zeros((0, 2))), (here, made0)), D)
         theta = np.full(len(ends), 2 * math.pi)
         if need.any():
@@ -1044,8 +1044,8 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         def seams_of(order):
             jj = np.fromiter((j for j, _ in order), np.int64, len(order))
             rr = np.fromiter((bool(r) for _, r in order), bool, len(order))[:, None]
-            fs = np.vstack([first_v[un], np.where(rr, last[jj], first[jj])])
-            ls = np.vstack([last_v[un], np.where(rr, first[jj], last[jj])])
+            fs = np.concatenate([first_v[un], np.where(rr, last[jj], first[jj])])
+            ls = np.concatenate([last_v[un], np.where(rr, first[jj], last[jj])])
             return seam_count(fs, ls, np.zeros(len(fs)), start_xy, D)[0]
         after = seams_of(res.order)
         stats["seams_after"] += after

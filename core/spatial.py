@@ -259,7 +259,7 @@ class SegmentGrid:
             t = np.where(l2s > 1e-18, t / np.maximum(l2s, 1e-18), 0.0)
         else:
             t /= l2[si]
-        np.clip(t, 0.0, 1.0, out=t)
+        np.minimum(np.maximum(t, 0.0, out=t), 1.0, out=t)      # np.clip, without its wrapper
         ex = np.multiply(dx, t, out=dx)
         ex += ax
         np.subtract(qx, ex, out=ex)
