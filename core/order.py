@@ -114,7 +114,9 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     say which original path and where on it a vertex was, when ps holds pieces of paths.
     keys = (as a sample, as a neighbour), one per path of ps: a sample is not paired with a
     path whose neighbour key equals its own sample key (pairs the caller would drop); with
-    own_only, a sample is paired with its own path only. wanted: the caller looks only at pairs
+    own_only, a sample is paired with its own path only. A fixed path's (sample key -1: flat at
+    the layer's Z, never cut) samples are its vertices only: its segments' mid-points say what
+    the touched paths' own samples against those segments say. wanted: the caller looks only at pairs
     with |dz| > wanted (the others may or may not be returned), which bounds the reach by the
     heights the paths span (see _wanted_reach). stash: given, the pairs are also put in
     stash["pairs"] (the split hands its last pass's to the graph)."""
@@ -133,10 +135,12 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     xyz = ps.xyz
     # Samples: every vertex and every segment's mid-point (enough to see where an order flips;
     # the checker samples every w/2).
-    mid = segs + 0.5
-    pos = np.concatenate([verts.astype(float), mid])
-    qxyz = np.concatenate([xyz[verts], xyz[segs] + (xyz[segs + 1] - xyz[segs]) * 0.5])
-    q_path = path_of_v[np.concatenate([verts, segs])]
+    qs = segs
+    if keys is not None and not own_only:
+        qs = segs[(np.asarray(keys[0]) != -1)[path_of_v[segs]]]       # no fixed mid-points
+    pos = np.concatenate([verts.astype(float), qs + 0.5])
+    qxyz = np.concatenate([xyz[verts], xyz[qs] + (xyz[qs + 1] - xyz[qs]) * 0.5])
+    q_path = path_of_v[np.concatenate([verts, qs])]
     skip = None if keys is None else (np.asarray(keys[0])[q_path], np.asarray(keys[1])[path_of_v[segs]])
     only = (q_path, path_of_v[segs]) if own_only else None
     if wanted is not None:

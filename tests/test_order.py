@@ -976,6 +976,29 @@ def test_nearest_along_is_lexsorts_first_of_each_group(seed, n, n_keys, n_pos):
     assert order._nearest_along(pos, key, d).tolist() == o[first].tolist()
 
 
+@settings(max_examples=80, deadline=None)
+@given(st.integers(0, 10_000), st.integers(2, 8), st.integers(1, 3), st.floats(0.0, 0.45))
+def test_fixed_paths_are_sampled_at_their_vertices_only(seed, n_paths, n_fixed, span):
+    """With fixed paths in the keys, their segments' mid-points are not samples; every other
+    sample's pairs are what pairing them all gives (a sample's pairs never depend on another's)."""
+    params = Params()
+    ps = random_pathset(seed, n_paths, span)
+    n_cut = max(1, n_paths - n_fixed)
+    e = interference.eps(params.w, params.tau, params.alpha_deg, ps.h)
+    own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
+    keys = order._fixed_keys(len(ps), n_cut)
+    got = order.interference_pairs(ps, np.arange(len(ps)), params, e, own, keys=keys, wanted=0.005)
+    # The same skips with the fixed key renamed: nothing is taken for fixed, every mid-point stays.
+    renamed = tuple(np.where(k == -1, -10**9, k) for k in keys)
+    full = order.interference_pairs(ps, np.arange(len(ps)), params, e, own, keys=renamed, wanted=0.005)
+    path_of_v = order._path_of_v(ps.off)
+    v = full[0]
+    fixed_mid = (v != np.floor(v)) & (path_of_v[np.floor(v).astype(np.int64)] >= n_cut)
+    assert not ((got[0] != np.floor(got[0])) & (path_of_v[np.floor(got[0]).astype(np.int64)] >= n_cut)).any()
+    for a, b in zip(got, full):
+        assert np.array_equal(a, b[~fixed_mid])
+
+
 def _spaced_numpy(cs, a, b, arc, min_len):
     """order._spaced as it was, with numpy arithmetic per value (the reference): clusters of
     cuts within min_len of their first, the middle one of each kept if both sides stay long."""
