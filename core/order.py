@@ -465,8 +465,7 @@ def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, round
             if flip is None or "pairs" not in st:
                 return split_all(turned, paths, params, band, rounds, fixed, min_len, graph_band, stash)
             # The turned paths' pairs are the same pairs, seen from the other end.
-            run_of = {r[0]: j for j, r in enumerate(runs)}
-            st["pairs"] = _mirrored(st["pairs"], cur, np.asarray([run_of[p] for p in flip.tolist()], np.int64))
+            st["pairs"] = _mirrored(st["pairs"], cur, flip)
             ps = turned
             cur = _pieces(ps, runs + fixed_runs)[0]
             cuts = _split_cuts(cur, np.arange(len(cur)), st["pairs"], orig, band)
@@ -484,22 +483,18 @@ def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, round
     runs = new_runs
     mapped = None
     for _ in range(rounds - 1):
-        every = runs + fixed_runs
-        sv, sg, dz, qpos, npos = mapped = _map_pairs(st["pairs"], pmap, every)
-        ra = np.asarray([r[1] for r in every], float)
-        rb = np.asarray([r[2] for r in every], float)
-        o = ra.argsort(kind="stable")
+        index = _RunIndex(runs + fixed_runs)
+        sv, sg, dz, qpos, npos = mapped = _map_pairs(st["pairs"], pmap, index)
         at = lambda x: path_of_v[np.minimum(np.floor(x + 1e-9).astype(np.int64), nv - 1)]
-        cuts = _cuts_of_pairs(qpos, npos, sv, sg, at(qpos), at(npos), dz, st["pairs"][3], ra[:len(runs)],
-                              ra[o], rb[o], ps, band)
+        cuts = _cuts_of_pairs(qpos, npos, sv, sg, at(qpos), at(npos), dz, st["pairs"][3], index.a[:len(runs)],
+                              index.lo, index.hi, ps, band)
         if len(cuts):
-            run_of = o[np.maximum(ra[o].searchsorted(cuts, "right") - 1, 0)]
-            new_runs = _cut_runs_at(runs, cuts, run_of, arc, min_len)
+            new_runs = _cut_runs_at(runs, cuts, index.holding(cuts), arc, min_len)
         if len(cuts) == 0 or len(new_runs) == len(runs):
             break
         runs, mapped = new_runs, None
     if stash is not None:
-        stash["mapped"] = mapped if mapped is not None else _map_pairs(st["pairs"], pmap, runs + fixed_runs)
+        stash["mapped"] = mapped if mapped is not None else _map_pairs(st["pairs"], pmap, _RunIndex(runs + fixed_runs))
     return runs
 
 
@@ -508,7 +503,8 @@ def _orient_from(ps: PathSet, paths: np.ndarray, params: Params, runs: list, cur
     """orient(ps, paths[can], ...) judged on the split's first pass (pieces `cur`, the runs'
     paths whole, and its pairs in st, paired down to `wanted`): orient's own pairing, of the
     same samples, keeps a path's pairs with itself beyond 2 band, all of them here. Returns
-    the (maybe turned) PathSet and the paths turned (None: orient was asked, it does not say)."""
+    the (maybe turned) PathSet and the pieces (runs) turned (None: orient was asked, it does
+    not say)."""
     if wanted is None or wanted > 2 * band:
         return orient(ps, paths[np.asarray(can, bool)], params, band, True)[0], None
     if "pairs" not in st:
@@ -520,8 +516,10 @@ def _orient_from(ps: PathSet, paths: np.ndarray, params: Params, runs: list, cur
                           dz[big], band)
     run_of = {r[0]: j for j, r in enumerate(runs)}
     j = np.asarray([run_of[p] for p in paths[np.asarray(can, bool)].tolist() if p in run_of], np.int64)
-    flip = np.asarray([runs[k][0] for k in j[bwd[j] < fwd[j] - 1e-9].tolist()], np.int64)
-    return (_turned(ps, flip) if len(flip) else ps), flip
+    flip = j[bwd[j] < fwd[j] - 1e-9]
+    if len(flip) == 0:
+        return ps, flip
+    return _turned(ps, np.asarray([runs[k][0] for k in flip.tolist()], np.int64)), flip
 
 
 def _mirrored(pairs: tuple, cur: PathSet, flip: np.ndarray) -> tuple:
@@ -547,23 +545,35 @@ def _mirrored(pairs: tuple, cur: PathSet, flip: np.ndarray) -> tuple:
     return v[o], g[o], dz[o], d[o], t[o]
 
 
-def _map_pairs(pairs: tuple, pmap: np.ndarray, runs: list) -> tuple:
+class _RunIndex:
+    """Runs (path, a, b) that partition some paths of a PathSet, looked up by position: paths
+    occupy disjoint ranges of its vertices, so a position alone says which run holds it."""
+
+    def __init__(self, runs: list) -> None:
+        self.a = np.asarray([r[1] for r in runs], float)
+        self.order = self.a.argsort(kind="stable")
+        self.lo = self.a[self.order]
+        self.hi = np.asarray([r[2] for r in runs], float)[self.order]
+
+    def holding(self, x: np.ndarray) -> np.ndarray:
+        """The run holding each position (at a cut, the run that starts there)."""
+        return self.order[np.maximum(self.lo.searchsorted(x + 1e-9, "right") - 1, 0)]
+
+
+def _map_pairs(pairs: tuple, pmap: np.ndarray, runs: _RunIndex) -> tuple:
     """interference_pairs' (v, g, dz, d, t) on pieces whose vertices sit at pmap in ps, as
-    (sample's run, neighbour point's run, dz, the two positions in ps) for runs (path, a, b)
-    that partition those pieces' paths."""
+    (sample's run, neighbour point's run, dz, the two positions in ps) for runs that partition
+    those pieces' paths."""
     v, g, dz, _, t = pairs
+    qpos, npos = _in_ps(pmap, v), _in_ps(pmap, g + t)
+    return runs.holding(qpos), runs.holding(npos), dz, qpos, npos
 
-    def at(x: np.ndarray) -> np.ndarray:
-        k = np.minimum(np.floor(x).astype(np.int64), len(pmap) - 2)
-        return pmap[k] + (pmap[k + 1] - pmap[k]) * (x - k)
 
-    qpos, npos = at(v), at(g + t)
-    ra = np.asarray([r[1] for r in runs], float)
-    o = ra.argsort(kind="stable")
-    # Paths occupy disjoint ranges of ps's vertices, so a position alone says which run holds
-    # it (at a cut, the run that starts there).
-    run_of = lambda x: o[np.maximum(ra[o].searchsorted(x + 1e-9, "right") - 1, 0)]
-    return run_of(qpos), run_of(npos), dz, qpos, npos
+def _in_ps(pmap: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Positions x on pieces (fractional vertex indices) as positions in the PathSet they were
+    cut from, their vertices being at pmap there."""
+    k = np.floor(x).astype(np.int64)
+    return pmap[k] + (pmap[np.minimum(k + 1, len(pmap) - 1)] - pmap[k]) * (x - k)
 
 
 def _near_paths(ps: PathSet, touched: np.ndarray, others: np.ndarray, r: float) -> np.ndarray:
@@ -620,9 +630,7 @@ def cut_runs(runs: list, pmap: np.ndarray, off: np.ndarray, cuts: np.ndarray,
     shorter than min_len: a sliver costs a travel and saves a plough the lift fixes in place."""
     if len(cuts) == 0:
         return runs
-    k0 = np.floor(cuts).astype(np.int64)
-    gpos = pmap[k0] + (pmap[np.minimum(k0 + 1, len(pmap) - 1)] - pmap[k0]) * (cuts - k0)
-    return _cut_runs_at(runs, gpos, _path_of_v(off)[k0], arc, min_len)
+    return _cut_runs_at(runs, _in_ps(pmap, cuts), _path_of_v(off)[np.floor(cuts).astype(np.int64)], arc, min_len)
 
 
 def _cut_runs_at(runs: list, gpos: np.ndarray, piece_of: np.ndarray, arc: np.ndarray | None,

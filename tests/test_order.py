@@ -699,6 +699,22 @@ def test_interference_pairs_reach_bound_keeps_every_wanted_pair(seed, n_paths, s
         assert np.array_equal(a[keep_f], b[keep_g])
 
 
+def _with_fixed(seed: int, n_paths: int, n_fixed: int, span: float):
+    """A random layer whose last n_fixed paths are untouched (flat at its Z): ps, the touched
+    paths, the fixed ones."""
+    ps = random_pathset(seed, n_paths, span)
+    fixed = np.arange(max(0, n_paths - n_fixed), n_paths)
+    ps.xyz[np.repeat(np.arange(n_paths), np.diff(ps.off)) >= n_paths - len(fixed), 2] = ps.z
+    return ps, np.arange(n_paths - len(fixed)), fixed
+
+
+def _same_edges(got: tuple, want: tuple) -> None:
+    """constraint_edges' results alike: edges, conflicts and weights."""
+    assert got[2] == want[2]
+    for a, b in zip((got[0], got[1], got[3]), (want[0], want[1], want[3])):
+        assert np.array_equal(a, b)
+
+
 def _same_pathset(a: antialias.PathSet, b: antialias.PathSet) -> None:
     for name in ("line_start", "line_stop", "off", "xyz", "delta", "e", "f", "touched"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
@@ -711,12 +727,8 @@ def test_the_graph_from_the_splits_stash_is_the_graph_from_scratch(seed, n_paths
     """When the split's last pass cut nothing, the graph takes its pieces, grid and vertex
     pairs: the pieces are those _pieces makes, the touched ones what _pieces makes of the runs,
     and the edges, conflicts and weights are those of pairing every sample from scratch."""
-    params = Params()
-    ps = random_pathset(seed, n_paths, span)
-    fixed = np.arange(max(0, n_paths - n_fixed), n_paths)
-    ps.xyz[np.repeat(np.arange(n_paths), np.diff(ps.off)) >= n_paths - len(fixed), 2] = ps.z
-    touched = np.arange(n_paths - len(fixed))
-    band = 0.01
+    params, band = Params(), 0.01
+    ps, touched, fixed = _with_fixed(seed, n_paths, n_fixed, span)
     for min_len in (0.0, 1.2):
         stash: dict = {}
         runs = order.split_all(ps, touched, params, 2 * band, fixed=fixed, min_len=min_len, graph_band=band,
@@ -728,9 +740,7 @@ def test_the_graph_from_the_splits_stash_is_the_graph_from_scratch(seed, n_paths
             _same_pathset(stash["pieces"], allp)
             got = order.constraint_edges(stash["pieces"], params, band, nT, pre=stash)
             want = order.constraint_edges(allp, params, band, nT)
-            assert got[2] == want[2]
-            for a, b in zip((got[0], got[1], got[3]), (want[0], want[1], want[3])):
-                assert np.array_equal(a, b)
+            _same_edges(got, want)
         _same_pathset(order._head(allp, nT), order._pieces(ps, runs)[0])
 
 
@@ -740,12 +750,8 @@ def test_the_graphs_own_pairs_give_what_self_plough_gives(seed, n_paths, n_fixed
     """The graph, asked for the pieces' pairs with themselves, sums them as self_plough does
     from its own pairing: the same numbers for every touched piece, with the split's stash or
     without, and the edges are those made without asking."""
-    params = Params()
-    ps = random_pathset(seed, n_paths, span)
-    fixed = np.arange(max(0, n_paths - n_fixed), n_paths)
-    ps.xyz[np.repeat(np.arange(n_paths), np.diff(ps.off)) >= n_paths - len(fixed), 2] = ps.z
-    touched = np.arange(n_paths - len(fixed))
-    band = 0.01
+    params, band = Params(), 0.01
+    ps, touched, fixed = _with_fixed(seed, n_paths, n_fixed, span)
     stash: dict = {}
     runs = order.split_all(ps, touched, params, 2 * band, fixed=fixed, graph_band=band, stash=stash)
     nT = len(runs)
@@ -755,9 +761,7 @@ def test_the_graphs_own_pairs_give_what_self_plough_gives(seed, n_paths, n_fixed
         own: dict = {}
         got = order.constraint_edges(stash["pieces"] if pre else allp, params, band, nT, pre=pre, own_out=own)
         plain = order.constraint_edges(allp, params, band, nT)
-        assert got[2] == plain[2]
-        for a, b in zip((got[0], got[1], got[3]), (plain[0], plain[1], plain[3])):
-            assert np.array_equal(a, b)
+        _same_edges(got, plain)
         f, b = own["self"]
         assert np.array_equal(f[:nT], want_f[:nT]) and np.array_equal(b[:nT], want_b[:nT])
 
@@ -776,7 +780,7 @@ def test_pairs_mapped_onto_cut_runs_land_on_the_run_holding_them(seed, n_paths, 
     own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
     pairs = order.interference_pairs(cur, np.arange(len(cur)), params, e, own)
     v, g = pairs[0], pairs[1]
-    sv, sg, dz, qpos, npos = order._map_pairs(pairs, pmap, runs)
+    sv, sg, dz, qpos, npos = order._map_pairs(pairs, pmap, order._RunIndex(runs))
     path_of_v = np.repeat(np.arange(len(cur)), np.diff(cur.off))
     assert np.array_equal(sv, path_of_v[np.floor(v).astype(np.int64)])
     assert np.array_equal(sg, path_of_v[g])
@@ -784,7 +788,7 @@ def test_pairs_mapped_onto_cut_runs_land_on_the_run_holding_them(seed, n_paths, 
     rng = np.random.default_rng(seed)
     cuts = np.sort(rng.uniform(0, max(1e-9, len(cur.xyz) - 1), n_cuts))
     cut = order.cut_runs(runs, pmap, cur.off, cuts)
-    sv, sg, _, qpos, npos = order._map_pairs(pairs, pmap, cut)
+    sv, sg, _, qpos, npos = order._map_pairs(pairs, pmap, order._RunIndex(cut))
     ra = np.array([r[1] for r in cut])
     rb = np.array([r[2] for r in cut])
     rp = np.array([r[0] for r in cut])
