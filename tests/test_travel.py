@@ -78,7 +78,9 @@ def test_every_travel_clears_what_it_must_and_ends_where_asked(z0, z1, need, dx,
     # Vertical moves only where the straight line would not do.
     straight_ok = not (hop and dx >= r.min_travel) and (not np.isfinite(need) or need <= min(max(z0, 1.2), max(z1, 1.2)) + travel.SKIM)
     if straight_ok and dx > 1e-3:
-        assert sum(1 for a, b in moves if np.allclose(a[:2], b[:2]) and a[2] < b[2] - 1e-3) == (1 if z0 < 1.2 - 5e-4 else 0)
+        # A rise is counted from 1e-4: the writer rises from 5e-4 below the floor, and one of
+        # 0.5-1 um is still the one rise expected.
+        assert sum(1 for a, b in moves if np.allclose(a[:2], b[:2]) and a[2] < b[2] - 1e-4) == (1 if z0 < 1.2 - 5e-4 else 0)
 
 
 def test_a_source_travel_after_a_moved_path_clears_what_lies_on_its_real_way():
