@@ -53,6 +53,12 @@ class Params:
         return max(self.s * h - h, t_lo - h), min(self.s * h, t_hi - h)
 
 
+def path_of_vertex(off: np.ndarray) -> np.ndarray:
+    """The path of every vertex of a PathSet with these offsets (one repeat of the offsets'
+    differences: np.repeat's and np.diff's wrappers cost more than a layer's few hundred)."""
+    return np.arange(len(off) - 1).repeat(off[1:] - off[:-1])
+
+
 @dataclass
 class PathSet:
     """The candidate paths of one layer, flattened. Vertex v of path p is at off[p] + k."""
@@ -84,7 +90,7 @@ class PathSet:
         none = np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.int64)
         if nv == 0:
             return none
-        path_of_v = np.repeat(np.arange(len(self)), np.diff(self.off))
+        path_of_v = path_of_vertex(self.off)
         first = np.zeros(nv, bool)
         first[self.off[:-1][np.diff(self.off) > 0]] = True
         raised = self.delta > 1e-6
@@ -233,7 +239,7 @@ def displace(program: Program, a: int, b: int, z: float, h: float, caster, param
     delta = np.where(top, np.nan_to_num(dz), 0.0)
     delta = np.clip(delta, lo, hi)
     delta[np.abs(delta) < 1e-6] = 0.0
-    path_of_v = np.repeat(np.arange(n_paths), np.diff(off))
+    path_of_v = path_of_vertex(off)
     if params.hold:
         delta = _hold_covered(xyz, path_of_v, top, delta, caster, z, hi, h, params.top_nz)
 

@@ -33,7 +33,7 @@ from typing import Callable
 import numpy as np
 
 from . import emit, interference, lift
-from .antialias import Params, PathSet
+from .antialias import Params, PathSet, path_of_vertex
 from .gcode import ARC, MOVE, Program
 from .seams import Contour, SearchResult, search, seam_count
 from .spatial import PointGrid, SegmentGrid, stable_order
@@ -46,12 +46,6 @@ _PERIMETER = ("perimeter", "wall", "overhang", "contour")
 _REVERSIBLE = ("infill", "skin", "fill", "solid", "ironing")
 _OBJECT_MARK = re.compile(r"^\s*(M486\b|EXCLUDE_OBJECT_(START|END)\b|;\s*(printing object|stop printing object))",
                           re.I)
-
-
-def _path_of_v(off: np.ndarray) -> np.ndarray:
-    """The path of every vertex of a PathSet with these offsets (np.repeat and np.diff as
-    ndarray arithmetic: their wrappers cost more than the work on a layer's few hundred)."""
-    return np.arange(len(off) - 1).repeat(off[1:] - off[:-1])
 
 
 @lru_cache(maxsize=1024)
@@ -81,7 +75,7 @@ def _arc(ps: PathSet) -> np.ndarray:
         d[1:] = interference.xy_length(np.diff(ps.xyz[:, :2], axis=0))
     d[ps.off[:-1][ps.off[1:] > ps.off[:-1]]] = 0.0
     c = d.cumsum()
-    path_of_v = _path_of_v(ps.off)
+    path_of_v = path_of_vertex(ps.off)
     return c - c[ps.off[:-1]][path_of_v]
 
 
@@ -127,7 +121,7 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
         return np.zeros(0), z, np.zeros(0), np.zeros(0), np.zeros(0)
     starts = off[:-1][paths]
     verts = starts.repeat(counts) + (np.arange(counts.sum()) - (counts.cumsum() - counts).repeat(counts))
-    path_of_v = _path_of_v(off)
+    path_of_v = path_of_vertex(off)
     nv = len(path_of_v)
     chosen = np.zeros(nv + 1, bool)
     chosen[verts] = True
@@ -261,7 +255,7 @@ def _split_cuts(ps: PathSet, paths: np.ndarray, pairs: tuple, key: np.ndarray | 
     """split_paths' cuts from the pairs interference_pairs made of these paths."""
     v, g, dz, d, t = pairs
     off = ps.off
-    path_of_v = _path_of_v(off)
+    path_of_v = path_of_vertex(off)
     vi = np.floor(v).astype(np.int64)
     k_of = key if key is not None else path_of_v
     return _cuts_of_pairs(v, g + t, path_of_v[vi], path_of_v[g], k_of[vi], k_of[g], dz, d,
@@ -381,7 +375,7 @@ def self_plough(ps: PathSet, paths: np.ndarray, params: Params, band: float) -> 
     # Only a path's pairs with itself count here.
     v, g, dz, _, t = interference_pairs(ps, paths, params, e, own, own_only=True,
                                         wanted=2 * band)
-    path_of_v = _path_of_v(ps.off)
+    path_of_v = path_of_vertex(ps.off)
     return _self_sums(len(ps), path_of_v[np.floor(v).astype(np.int64)], path_of_v[g], v, g + t, dz, band)
 
 
@@ -449,7 +443,7 @@ def split_all(ps: PathSet, paths: np.ndarray, params: Params, band: float, round
     stash["reversed"] says how many were."""
     runs = [(int(p), float(ps.off[p]), float(ps.off[p + 1] - 1)) for p in paths.tolist()
             if ps.off[p + 1] - ps.off[p] >= 2]
-    path_of_v = _path_of_v(ps.off)
+    path_of_v = path_of_vertex(ps.off)
     fixed_runs = _whole(ps, fixed)
     cur, pmap = _pieces(ps, runs + fixed_runs)
     orig = path_of_v[np.minimum(np.maximum(np.floor(pmap).astype(np.int64), 0), len(path_of_v) - 1)]
@@ -511,7 +505,7 @@ def _orient_from(ps: PathSet, paths: np.ndarray, params: Params, runs: list, cur
         return ps, np.zeros(0, np.int64)
     v, g, dz, _, t = st["pairs"]
     big = np.abs(dz) > 2 * band
-    pv = _path_of_v(cur.off)
+    pv = path_of_vertex(cur.off)
     fwd, bwd = _self_sums(len(cur), pv[np.floor(v[big]).astype(np.int64)], pv[g[big]], v[big], (g + t)[big],
                           dz[big], band)
     run_of = {r[0]: j for j, r in enumerate(runs)}
@@ -529,7 +523,7 @@ def _mirrored(pairs: tuple, cur: PathSet, flip: np.ndarray) -> tuple:
     mid-points by segment; by segment within a sample)."""
     v, g, dz, d, t = pairs
     off = cur.off
-    path_of_v = _path_of_v(off)
+    path_of_v = path_of_vertex(off)
     turn = np.zeros(len(cur), bool)
     turn[flip] = True
     ends = off[:-1] + off[1:] - 1
@@ -581,7 +575,7 @@ def _near_paths(ps: PathSet, touched: np.ndarray, others: np.ndarray, r: float) 
     untouched neighbours the graph needs."""
     if len(others) == 0 or len(touched) == 0:
         return np.zeros(0, np.int64)
-    path_of_v = _path_of_v(ps.off)
+    path_of_v = path_of_vertex(ps.off)
     is_t = np.zeros(len(ps), bool)
     is_t[touched] = True
     is_o = np.zeros(len(ps), bool)
@@ -630,7 +624,7 @@ def cut_runs(runs: list, pmap: np.ndarray, off: np.ndarray, cuts: np.ndarray,
     shorter than min_len: a sliver costs a travel and saves a plough the lift fixes in place."""
     if len(cuts) == 0:
         return runs
-    return _cut_runs_at(runs, _in_ps(pmap, cuts), _path_of_v(off)[np.floor(cuts).astype(np.int64)], arc, min_len)
+    return _cut_runs_at(runs, _in_ps(pmap, cuts), path_of_vertex(off)[np.floor(cuts).astype(np.int64)], arc, min_len)
 
 
 def _cut_runs_at(runs: list, gpos: np.ndarray, piece_of: np.ndarray, arc: np.ndarray | None,
@@ -792,7 +786,7 @@ def constraint_edges(pieces: PathSet, params: Params, band: float, n_touched: in
             own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
             v, g, dz, _, t = interference_pairs(pieces, np.arange(n), params, e, own,
                                                 keys=_fixed_keys(n, n_touched, same=own_out is None), wanted=band)
-        path_of_v = _path_of_v(pieces.off)
+        path_of_v = path_of_vertex(pieces.off)
         sv, sg, qpos, npos = path_of_v[np.floor(v).astype(np.int64)], path_of_v[g], v, g + t
     if own_out is not None:
         own_out["self"] = _self_sums(n, sv, sg, qpos, npos, dz, band)

@@ -995,7 +995,7 @@ def test_fixed_paths_are_sampled_at_their_vertices_only(seed, n_paths, n_fixed, 
     # The same skips with the fixed key renamed: nothing is taken for fixed, every mid-point stays.
     renamed = tuple(np.where(k == -1, -10**9, k) for k in keys)
     full = order.interference_pairs(ps, np.arange(len(ps)), params, e, own, keys=renamed, wanted=0.005)
-    path_of_v = order._path_of_v(ps.off)
+    path_of_v = antialias.path_of_vertex(ps.off)
     v = full[0]
     fixed_mid = (v != np.floor(v)) & (path_of_v[np.floor(v).astype(np.int64)] >= n_cut)
     assert not ((got[0] != np.floor(got[0])) & (path_of_v[np.floor(got[0]).astype(np.int64)] >= n_cut)).any()
