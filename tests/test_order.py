@@ -920,7 +920,18 @@ def test_mirrored_pairs_are_the_pairs_of_the_turned_paths(seed, n_paths, span, m
         v, g, dz, d, t = p
         return np.column_stack([v, np.round(g + t, 7), np.round(dz, 7), np.round(d, 7)])
 
-    a, b = rows(got), rows(fresh)
+    def distinct(r):
+        # A foot a hair inside a segment next to its clamped twin at the joint (the same point,
+        # distance equal within local_nearest's 1e-9) is kept or not by the rounding of the side
+        # the segments are walked from: one point, so one pair.
+        keep = np.ones(len(r), bool)
+        for i in range(1, len(r)):
+            same = ((r[:i, 0] == r[i, 0]) & (np.abs(r[:i, 1] - r[i, 1]) < 1e-3) &
+                    (np.abs(r[:i, 2:] - r[i, 2:]) < 1e-6).all(axis=1) & keep[:i])
+            keep[i] = not same.any()
+        return r[keep]
+
+    a, b = distinct(rows(got)), distinct(rows(fresh))
     assert len(a) == len(b)
     assert np.array_equal(a[:, 0], b[:, 0])          # the samples, in the pairing's order
     a, b = a[np.lexsort(a.T[::-1])], b[np.lexsort(b.T[::-1])]
