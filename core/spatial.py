@@ -25,8 +25,14 @@ def stable_order(key: np.ndarray, n: int) -> np.ndarray:
 
 
 class PointGrid:
-    def __init__(self, xy: np.ndarray, values: np.ndarray, radius: float) -> None:
+    """Points in cells one radius wide. rank (a non-negative integer per point): a cell's points
+    are held in ascending rank, so that within(before=) takes only the points ranked below a
+    bound without looking at the others."""
+
+    def __init__(self, xy: np.ndarray, values: np.ndarray, radius: float, rank: np.ndarray | None = None) -> None:
         self.radius = float(radius)
+        self.rank = None if rank is None else np.asarray(rank, np.int64).reshape(-1)
+        self._ck = None
         self.xy = np.asarray(xy, float).reshape(-1, 2)
         self.values = np.asarray(values, float).reshape(-1)
         self.cell = max(self.radius, 1e-6)
@@ -40,19 +46,25 @@ class PointGrid:
         ij = np.floor((self.xy - self.origin) / self.cell).astype(np.int64)
         self.shape = (int(ij[:, 0].max()) + 2, int(ij[:, 1].max()) + 2)
         key = ij[:, 0] * self.shape[1] + ij[:, 1]
-        self.order = stable_order(key, self.shape[0] * self.shape[1])
-        counts = np.bincount(key, minlength=self.shape[0] * self.shape[1])
+        n_cells = self.shape[0] * self.shape[1]
+        if self.rank is None:
+            self.order = stable_order(key, n_cells)
+        else:
+            # By cell, then by rank: (cell, rank) keys ascend over the whole grid.
+            n_rank = int(self.rank.max()) + 1
+            by_rank = stable_order(self.rank, n_rank)
+            self.order = by_rank[stable_order(key[by_rank], n_cells)]
+            self._ck = key[self.order] * (n_rank + 1) + self.rank[self.order]
+            self._n_rank = n_rank
+        counts = np.bincount(key, minlength=n_cells)
         self.starts = np.concatenate([[0], counts.cumsum()])
 
     def __len__(self) -> int:
         return len(self.xy)
 
-    def pairs(self, q: np.ndarray, radius: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """All (query index, point index) pairs closer than radius (<= the grid's radius)."""
-        r = self.radius if radius is None else float(radius)
-        q = np.asarray(q, float).reshape(-1, 2)
-        if len(self.xy) == 0 or len(q) == 0:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    def _candidates(self, q: np.ndarray, bound: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(query, point) of every point in each query's 3x3 block of cells; bound (one per
+        query, with ranks): only the points ranked below it."""
         ij = np.floor((q - self.origin) / self.cell).astype(np.int64)
         # The 3x3 block of every query at once, pass by pass (dx, dy), queries in order within
         # a pass: the order the pairs have always come in.
@@ -61,16 +73,62 @@ class PointGrid:
         ok = ((ci >= 0) & (cj >= 0) & (ci < self.shape[0]) & (cj < self.shape[1])).ravel()
         key = (ci * self.shape[1] + cj).ravel()[ok]
         lo = self.starts[key]
-        cnt = self.starts[key + 1] - lo
+        if bound is None:
+            cnt = self.starts[key + 1] - lo
+        elif self._ck is None:
+            raise ValueError("PointGrid: a bound needs a grid made with ranks")
+        else:
+            b = np.minimum(np.maximum(np.asarray(bound, np.int64), 0), self._n_rank)
+            b = np.tile(b, 9)[ok]
+            cnt = self._ck.searchsorted(key * (self._n_rank + 1) + b) - lo
         total = int(cnt.sum())
         if total == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         qi = (np.tile(np.arange(len(q)), 9)[ok]).repeat(cnt)
         pi = self.order[(lo - cnt.cumsum() + cnt).repeat(cnt) + np.arange(total)]
-        d = q[qi] - self.xy[pi]
-        dx, dy = d[:, 0], d[:, 1]
-        near = dx * dx + dy * dy <= r * r           # einsum's sum of the two squares, without its wrapper
+        return qi, pi
+
+    def _d2(self, q: np.ndarray, qi: np.ndarray, pi: np.ndarray) -> np.ndarray:
+        # Per coordinate on flat columns: a gather of (n, 2) rows costs several times more.
+        if getattr(self, "_cols", None) is None:
+            self._cols = self.xy[:, 0].copy(), self.xy[:, 1].copy()
+        px, py = self._cols
+        dx = q[:, 0][qi]
+        dx -= px[pi]
+        dy = q[:, 1][qi]
+        dy -= py[pi]
+        dx *= dx
+        dy *= dy
+        dx += dy                    # einsum's sum of the two squares, without its wrapper
+        return dx
+
+    def pairs(self, q: np.ndarray, radius: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """All (query index, point index) pairs closer than radius (<= the grid's radius)."""
+        r = self.radius if radius is None else float(radius)
+        q = np.asarray(q, float).reshape(-1, 2)
+        if len(self.xy) == 0 or len(q) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        qi, pi = self._candidates(q)
+        if len(qi) == 0:
+            return qi, pi
+        near = (self._d2(q, qi, pi) <= r * r).nonzero()[0]
         return qi[near], pi[near]
+
+    def within(self, q: np.ndarray, radius: float | None = None,
+               below: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """pairs(q, radius) with the distance of each. below (one integer per query, on a grid
+        made with ranks): only the points ranked below it, in (cell, rank) order within each
+        query's block (the others are never looked at)."""
+        r = self.radius if radius is None else float(radius)
+        q = np.asarray(q, float).reshape(-1, 2)
+        if len(self.xy) == 0 or len(q) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+        qi, pi = self._candidates(q, below)
+        if len(qi) == 0:
+            return qi, pi, np.zeros(0)
+        d2 = self._d2(q, qi, pi)
+        near = (d2 <= r * r).nonzero()[0]
+        return qi[near], pi[near], np.sqrt(d2[near])
 
     def max_within(self, q: np.ndarray, radius: float | None = None, default: float = -np.inf) -> np.ndarray:
         """Largest value among points within radius of each query (default where none)."""
@@ -86,12 +144,18 @@ def sample_segments(a: np.ndarray, b: np.ndarray, step: float) -> tuple[np.ndarr
     """Points every <= step along segments a[i]->b[i] (ends included) and the segment of each."""
     a = np.asarray(a, float)
     b = np.asarray(b, float)
-    length = np.linalg.norm(b - a, axis=1)
+    ax, ay = a[:, 0], a[:, 1]
+    dx, dy = b[:, 0] - ax, b[:, 1] - ay
+    length = np.sqrt(dx * dx + dy * dy)         # np.linalg.norm's, to the bit
     n = np.maximum(1, np.ceil(length / step).astype(np.int64))
-    seg = (np.arange(len(a))).repeat(n + 1)
-    t = np.arange((n + 1).sum()) - ((n + 1).cumsum() - (n + 1)).repeat(n + 1)
-    t = t / n.repeat(n + 1)
-    pts = a[seg] + (b[seg] - a[seg]) * t[:, None]
+    m = n + 1
+    seg = (np.arange(len(a))).repeat(m)
+    t = np.arange(len(seg)) - (m.cumsum() - m).repeat(m)
+    t = t / n.repeat(m)
+    # Per coordinate: gathers of (n, 2) rows cost several times more.
+    pts = np.empty((len(seg), 2))
+    pts[:, 0] = ax[seg] + dx[seg] * t
+    pts[:, 1] = ay[seg] + dy[seg] * t
     return pts, seg
 
 

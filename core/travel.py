@@ -89,7 +89,7 @@ class Beads:
         self.reach = (params.tau + params.w) / 2.0 + max(0.0, rise) * cot + params.w / 4
         self.top = np.asarray(top, float)
         self.pos = np.asarray(pos, np.int64)
-        self.grid = PointGrid(xy, self.top, self.reach) if len(self.top) else None
+        self.grid = PointGrid(xy, self.top, self.reach, rank=self.pos) if len(self.top) else None
 
     @classmethod
     def from_paths(cls, ps, pos_of_path: np.ndarray, params) -> "Beads":
@@ -106,13 +106,10 @@ class Beads:
         if self.grid is None or len(starts) == 0:
             return out
         pts, seg = sample_segments(np.asarray(starts, float), np.asarray(ends, float), self.params.w / 2)
-        qi, bi = self.grid.pairs(pts, self.reach)
         before = np.broadcast_to(np.asarray(before), (len(starts),))
-        ok = self.pos[bi] < before[seg[qi]]
-        qi, bi = qi[ok], bi[ok]
+        qi, bi, d = self.grid.within(pts, self.reach, below=before[seg])
         if len(qi) == 0:
             return out
-        d = np.linalg.norm(pts[qi] - self.grid.xy[bi], axis=1)
         p = self.params
         z = self.top[bi] - surface_height(d, p.w, p.tau, p.alpha_deg)
         np.maximum.at(out, seg[qi], z)
