@@ -27,7 +27,7 @@ import numpy as np
 
 from .antialias import Params, PathSet
 from . import travel as travel_mod
-from .gcode import ARC, MOVE, SETPOS, Program, fmt, move_lines
+from .gcode import ARC, MOVE, SETPOS, MoveText, Program, fmt
 
 
 @dataclass
@@ -167,7 +167,8 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
         keys, starts, ends, before = [], [], [], []
         for k, it in enumerate(plan.items):
             if it[0] == "src":
-                mv = np.nonzero(np.isin(program.kind[it[1]:it[2]], (MOVE, ARC)))[0]
+                kd = program.kind[it[1]:it[2]]
+                mv = ((kd == MOVE) | (kd == ARC)).nonzero()[0]
                 if len(mv):
                     here = tuple(program.xyz[it[1] + int(mv[-1]), :2])
             else:
@@ -205,6 +206,8 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
 
     moved_xy = program.moved_xy
     fold, dead = _source_travels(program, plan, pset)
+    # Every path the plan prints, formatted at once.
+    text_of = MoveText(pset.xyz, pset.e, pset.f, pset.off, _distinct_paths(plan.items))
     for pos, item in enumerate(plan.items):
         if item[0] == "src":
             realign(item[1])
@@ -311,10 +314,10 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
             elif abs(xyz[0, 2] - z0) > 5e-4:
                 emit(f"G1 Z{fmt(xyz[0, 2], 3)}")
             rel = rel_at(cur["line"])
-            e_words = pset.e[sl][1:] if rel else e0 + np.cumsum(pset.e[sl][1:])
-            prev = (xyz[0, 0], xyz[0, 1], xyz[0, 2])
-            for text in move_lines(xyz[1:], e_words, pset.f[sl][1:], prev, f0):
-                emit(text)
+            e_words = None if rel else e0 + np.cumsum(pset.e[sl][1:])
+            # (A move with E is never one of the writer's Z-only moves: no need for emit's test.)
+            moves = text_of.lines(p, f0, e_words)
+            out.extend([t + "\r" for t in moves] if crlf else moves)
             e_end = e0 if rel or not len(e_words) else float(e_words[-1])
             f_end = float(pset.f[sl][-1]) if len(xyz) > 1 else f0
             settle(cur["line"] if reordered else lineN, float(xyz[-1, 2]), e_end, f_end,
@@ -504,6 +507,10 @@ def _source_travels(program: Program, plan: Plan, pset: PathSet) -> tuple[dict[i
         if not after_extrusion:
             dead.add(i)
     return fold, dead
+
+
+def _distinct_paths(items: list) -> np.ndarray:
+    return np.unique(np.fromiter((it[1] for it in items if it[0] == "path"), np.int64))
 
 
 def _with_z(line: str, z: float) -> str:

@@ -516,41 +516,69 @@ def fmt_array(v: np.ndarray, digits: int) -> list[str]:
     return [s.rstrip("0").rstrip(".") if "." in s else s for s in [f % x for x in r.tolist()]]
 
 
-def move_lines(xyz: np.ndarray, e: np.ndarray | None, f: np.ndarray | None,
-               prev_xyz: Sequence[float], prev_f: float, cmd: str = "G1") -> list[str]:
-    """G1 lines for moves to xyz[i], each with E e[i] (None = no E word) and F f[i] when it changes.
+class MoveText:
+    """G1 lines for the moves along polylines: polyline k runs through xyz[off[k]] ..
+    xyz[off[k + 1] - 1] and each later vertex is one move, with its E word and an F word where
+    the feed changes. Every vertex's words are formatted in one pass for the polylines in `use`
+    (a layer's paths at once: formatting per path costs more in calls than in digits).
 
     Coordinates are written to 1 um, E to 0.00001 and F to 0.1 mm/min; unchanged axes are left
     out so the line count and the serial bytes stay close to the slicer's own.
     """
-    n = len(xyz)
-    if n == 0:
-        return []
-    q = np.round(np.asarray(xyz, float), 3)
-    prevq = np.vstack([np.round(np.asarray(prev_xyz, float), 3)[None, :], q[:-1]])
-    changed = q != prevq
-    sx, sy, sz = fmt_array(q[:, 0], 3), fmt_array(q[:, 1], 3), fmt_array(q[:, 2], 3)
-    se = fmt_array(e, 5) if e is not None else None
-    if f is not None:
-        fq = np.round(np.asarray(f, float), 1)
-        prev_fq = np.concatenate([[round(prev_f, 1)], fq[:-1]])
-        f_changed = fq != prev_fq
-        sf = fmt_array(fq, 1)
-    out = []
-    for i in range(n):
-        parts = [cmd]
-        if changed[i, 0]:
-            parts.append("X" + sx[i])
-        if changed[i, 1]:
-            parts.append("Y" + sy[i])
-        if changed[i, 2]:
-            parts.append("Z" + sz[i])
-        if se is not None:
-            parts.append("E" + se[i])
-        if f is not None and f_changed[i]:
-            parts.append("F" + sf[i])
-        out.append(" ".join(parts))
-    return out
+
+    def __init__(self, xyz: np.ndarray, e: np.ndarray, f: np.ndarray, off: np.ndarray,
+                 use: np.ndarray | None = None, cmd: str = "G1") -> None:
+        off = np.asarray(off, np.int64)
+        ks = np.arange(len(off) - 1) if use is None else np.asarray(use, np.int64)
+        cnt = off[ks + 1] - off[ks]
+        # The used polylines' vertices, one run each; at[k]: where polyline k's run begins.
+        self.at = np.full(len(off) - 1, -1, np.int64)
+        self.at[ks] = cnt.cumsum() - cnt
+        rows = (off[ks] - cnt.cumsum() + cnt).repeat(cnt) + np.arange(int(cnt.sum()))
+        self.off = off
+        self.e = np.asarray(e, float)[rows]
+        q = np.round(np.asarray(xyz, float)[rows], 3)
+        # Against the vertex before (within a run: a polyline's first vertex starts no move).
+        changed = np.ones((len(q), 3), bool)
+        changed[1:] = q[1:] != q[:-1]
+        words = [fmt_array(q[:, i], 3) for i in range(3)]
+        heads = []
+        for cx, cy, cz, x, y, z in zip(changed[:, 0].tolist(), changed[:, 1].tolist(), changed[:, 2].tolist(),
+                                       *words):
+            h = cmd
+            if cx:
+                h += " X" + x
+            if cy:
+                h += " Y" + y
+            if cz:
+                h += " Z" + z
+            heads.append(h + " E")
+        self.heads = heads
+        self.fq = np.round(np.asarray(f, float)[rows], 1)
+        f_changed = np.ones(len(q), bool)
+        f_changed[1:] = self.fq[1:] != self.fq[:-1]
+        self.sf = fmt_array(self.fq, 1)
+        self.f_words = [" F" + w if c else "" for w, c in zip(self.sf, f_changed.tolist())]
+        self._se: list[str] | None = None
+
+    def lines(self, k: int, prev_f: float, e_words: np.ndarray | None = None) -> list[str]:
+        """The moves of polyline k, from its first vertex on (with the printer's feed prev_f
+        before them). E words: the polyline's own (relative E), or e_words, one per move."""
+        i0 = int(self.at[k]) + 1
+        i1 = i0 + int(self.off[k + 1] - self.off[k]) - 1
+        if i1 <= i0:
+            return []
+        if e_words is None:
+            if self._se is None:
+                self._se = fmt_array(self.e, 5)
+            se = self._se[i0:i1]
+        else:
+            se = fmt_array(e_words, 5)
+        out = [h + e + fw for h, e, fw in zip(self.heads[i0:i1], se, self.f_words[i0:i1])]
+        # The first move's F word is decided by the printer's feed, not the vertex before.
+        fw = " F" + self.sf[i0] if self.fq[i0] != round(prev_f, 1) else ""
+        out[0] = self.heads[i0] + se[0] + fw
+        return out
 
 
 def join(lines: Iterable[str], crlf: bool = False) -> str:

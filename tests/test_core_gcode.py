@@ -64,6 +64,50 @@ def test_fmt(v, d, s):
     assert gcode.fmt_array(np.array([v]), d) == [s]
 
 
+def _one_polyline_lines(xyz, e, f, prev_f):
+    """The moves of one polyline written the plain way, word by word with gcode.fmt: what
+    MoveText must give for every polyline of a set."""
+    out, prev, pf = [], [float(v) for v in np.round(xyz[0], 3)], round(prev_f, 1)
+    for v in range(1, len(xyz)):
+        q = [float(np.round(x, 3)) for x in xyz[v]]
+        words = ["G1"] + [a + gcode.fmt(q[i], 3) for i, a in enumerate("XYZ") if q[i] != prev[i]]
+        words.append("E" + gcode.fmt(float(np.round(e[v], 5)), 5))
+        fq = float(np.round(f[v], 1))
+        if fq != pf:
+            words.append("F" + gcode.fmt(fq, 1))
+        out.append(" ".join(words))
+        prev, pf = q, fq
+    return out
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.integers(0, 10_000), st.integers(1, 6), st.booleans())
+def test_move_text_writes_each_polyline_as_alone(seed, n, absolute):
+    """MoveText formats every vertex of a set of polylines at once; each polyline's lines are
+    the ones it gets written alone (axes left out where unchanged to the micron, E always, F
+    where it changes, the first move's F against the printer's feed), relative or absolute E."""
+    rng = np.random.default_rng(seed)
+    cnt = rng.integers(1, 7, n)
+    off = np.concatenate([[0], cnt.cumsum()])
+    m = int(off[-1])
+    # Repeated and near-repeated coordinates (equal to the micron or not), feeds that repeat.
+    xyz = np.round(rng.uniform(-5, 5, (m, 3)), int(rng.integers(1, 5)))
+    xyz[rng.random((m, 3)) < 0.3] = 1.0
+    xyz[rng.random((m, 3)) < 0.1] += 4e-4
+    e = rng.uniform(-0.1, 1, m)
+    f = rng.choice([1200.0, 1200.04, 1800.0, 600.16], m)
+    use = np.sort(rng.choice(n, int(rng.integers(1, n + 1)), replace=False))
+    text = gcode.MoveText(xyz, e, f, off, use)
+    for k in use.tolist():
+        sl = slice(int(off[k]), int(off[k + 1]))
+        prev_f = float(rng.choice([1200.0, 1800.0, 900.0]))
+        ev = e[sl].copy()
+        if absolute:
+            ev[1:] = 3.0 + np.cumsum(e[sl][1:])
+        got = text.lines(k, prev_f, ev[1:] if absolute else None)
+        assert got == _one_polyline_lines(xyz[sl], ev, f[sl], prev_f)
+
+
 @pytest.mark.parametrize("path", ALL, ids=[p.name for p in ALL])
 def test_fixture_layers_same_with_and_without_comments(path):
     text = path.read_text()
