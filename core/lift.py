@@ -19,6 +19,8 @@ from .spatial import stable_order
 # The replay is held to the tolerance less this margin (mm), and a lifted vertex ends a little
 # below that again: the file's 3-decimal XYZ never tips a pair over the tolerance.
 _MARGIN = 0.003
+# Layers with at most this many rows are paired whole (see _settle).
+_FEW_ROWS = 2000
 
 
 def layer_moves(program: Program, items: list, paths: PathSet) -> tuple:
@@ -159,7 +161,9 @@ def _settle(program: Program, items: list, paths: PathSet, params: Params, tol: 
     line's tip, or a vertex already at the top), or None when the iterations ran out."""
     p0, p1, ext, trav, vtx = layer_moves(program, items, paths)
     mine = vtx >= 0
-    far = ~near_rows(p0, p1, mine, reach)
+    # Far source lines are left out of the pairing only on big layers: on a small one most rows
+    # are near a piece, and finding the few that are not costs more than pairing them.
+    far = ~near_rows(p0, p1, mine, reach) if len(vtx) > _FEW_ROWS else np.zeros(len(vtx), bool)
     ext = ext & ~far
     if not (ext & mine).any():
         return 0
