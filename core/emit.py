@@ -379,16 +379,18 @@ _E_ONLY = re.compile(r"^G1\s+E\s*([-+]?(?:\d+\.?\d*|\.\d+))(?:\s+F\s*(\d+\.?\d*|
 _IDLE = re.compile(r"^\s*(?:;.*)?$|^G1\s+F\s*[\d.]+\s*(?:;.*)?$|^M(?:73|117)\b", re.I)
 
 
+_E_HEADS = {a + "1 " + b for a in "Gg" for b in "Ee"}
+_FW_HEADS = {"G11", "g11"}
+
+
 def _drop_idle_unretracts(out: list[str]) -> list[str]:
     """An unretract followed, with nothing moving in between, by a retraction of the same
     length (a source span's end, then the writer's travel to a reordered path) is no motion at
     all: both go, the filament stays retracted. Relative E only (the caller checks)."""
     drop: dict[int, str | None] = {}
     n = len(out)
-    for i in range(n):
-        head = out[i][:4].upper()
-        if head != "G1 E" and head[:3] != "G11":
-            continue                # the common case, without a regex
+    # Only lines that begin "G1 E" or "G11" (any case) can be an unretract: found in one pass.
+    for i in [i for i, ln in enumerate(out) if ln[:4] in _E_HEADS or ln[:3] in _FW_HEADS]:
         line = out[i].rstrip("\r")
         m = _E_ONLY.match(line)
         fw = line.strip().upper() == "G11"
