@@ -88,6 +88,7 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
     out: list[str] = []
     st = PrinterState(state.z, state.e, state.f)
     lines = program.lines
+    kind, moved_xy = program.kind, program.moved_xy
     crlf = program.crlf
     layer_z = ps.z
     pset = plan.paths if plan.paths is not None else ps
@@ -159,18 +160,37 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
         if t != cur["line"] + 1:
             settle(t - 1, *printer())
 
-    # Lifts for the travels to reordered paths, in one query: each starts where the item
-    # before it left the printer (a realigning travel, if any, is asked for on its own).
+    fold, dead = _source_travels(program, plan, pset)
+    # Lifts for the travels the writer will make, in one query: to each reordered path, and
+    # back onto the source's track at the first move of a span after one or after a gap. Each starts where
+    # the item before it left the printer, and is used only if the printer is there (any other
+    # travel is asked for on its own).
     planned: dict = {}
     if beads.grid is not None:
         here = None
         keys, starts, ends, before = [], [], [], []
         for k, it in enumerate(plan.items):
             if it[0] == "src":
-                kd = program.kind[it[1]:it[2]]
-                mv = ((kd == MOVE) | (kd == ARC)).nonzero()[0]
-                if len(mv):
-                    here = tuple(program.xyz[it[1] + int(mv[-1]), :2])
+                kd = kind[it[1]:it[2]]
+                mv = ((kd == MOVE) | (kd == ARC)).nonzero()[0] + it[1]
+                prev = plan.items[k - 1] if k else None
+                # After a reordered path, or lines left out, the printer may be off the source's track.
+                off_track = prev is not None and ((prev[0] == "path" and prev[2]) or (prev[0] == "src" and prev[2] != it[1]))
+                if off_track and here is not None:
+                    # (A dead travel leaves the printer where it is.)
+                    first = _first_live(mv[moved_xy[mv]], dead)
+                    if first is not None:
+                        if kind[first] == MOVE and program.de[first] <= 1e-9 and _XY_BOTH.search(_code_upper(lines[first])):
+                            keys.append(("src", first))
+                            ends.append(tuple(program.xyz[first, :2]))
+                        else:
+                            keys.append((k, tuple(program.start_xyz[first, :2])))
+                            ends.append(keys[-1][1])
+                        starts.append(here)
+                        before.append(k)
+                last = _first_live(mv[::-1], dead)
+                if last is not None:
+                    here = tuple(program.xyz[last, :2])
             else:
                 sl = pset.path(it[1])
                 if sl.stop > sl.start:
@@ -204,8 +224,6 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
             emit(f"G92 E{fmt(src_e_before, 5)}")
         st.e = None
 
-    moved_xy = program.moved_xy
-    fold, dead = _source_travels(program, plan, pset)
     # Every path the plan prints, formatted at once.
     text_of = MoveText(pset.xyz, pset.e, pset.f, pset.off, _distinct_paths(plan.items))
     for pos, item in enumerate(plan.items):
@@ -232,7 +250,11 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
                     if moved and not extruding and cur["xy"] is not None and beads.grid is not None:
                         # The printer is not where the source thinks (a path was moved away):
                         # this travel starts from where the printer is.
-                        got = beads.need(np.array([cur["xy"]]), np.array([program.xyz[i, :2]]), pos)[0]
+                        hit = planned.get(("src", i))
+                        if hit is not None and abs(hit[0][0] - cur["xy"][0]) < 1e-9 and abs(hit[0][1] - cur["xy"][1]) < 1e-9:
+                            got = hit[1]
+                        else:
+                            got = beads.need(np.array([cur["xy"]]), np.array([program.xyz[i, :2]]), pos)[0]
                         need = float(got) if np.isfinite(got) else None
                     if not moved and not program.has_z[i]:
                         pass                # E or F only: at whatever Z the printer is
@@ -379,8 +401,20 @@ _E_ONLY = re.compile(r"^G1\s+E\s*([-+]?(?:\d+\.?\d*|\.\d+))(?:\s+F\s*(\d+\.?\d*|
 _IDLE = re.compile(r"^\s*(?:;.*)?$|^G1\s+F\s*[\d.]+\s*(?:;.*)?$|^M(?:73|117)\b", re.I)
 
 
-_E_HEADS = {a + "1 " + b for a in "Gg" for b in "Ee"}
-_FW_HEADS = {"G11", "g11"}
+# Only lines that begin "G1 E" or "G11" (any case) can be an unretract.
+_E_HEAD = re.compile(r"^(?:G1 E|G11)", re.I | re.M)
+
+
+def _lines_matching(out: list[str], head: re.Pattern) -> list[int]:
+    """Indices of the lines a multi-line pattern matches at: one scan of the joined text (in C)
+    instead of a Python test per line; the few matches are counted back to their lines."""
+    text = "\n".join(out)
+    found, line, at = [], 0, 0
+    for m in head.finditer(text):
+        line += text.count("\n", at, m.start())
+        at = m.start()
+        found.append(line)
+    return found
 
 
 def _drop_idle_unretracts(out: list[str]) -> list[str]:
@@ -389,8 +423,7 @@ def _drop_idle_unretracts(out: list[str]) -> list[str]:
     all: both go, the filament stays retracted. Relative E only (the caller checks)."""
     drop: dict[int, str | None] = {}
     n = len(out)
-    # Only lines that begin "G1 E" or "G11" (any case) can be an unretract: found in one pass.
-    for i in [i for i, ln in enumerate(out) if ln[:4] in _E_HEADS or ln[:3] in _FW_HEADS]:
+    for i in _lines_matching(out, _E_HEAD):
         line = out[i].rstrip("\r")
         m = _E_ONLY.match(line)
         fw = line.strip().upper() == "G11"
@@ -509,6 +542,14 @@ def _source_travels(program: Program, plan: Plan, pset: PathSet) -> tuple[dict[i
         if not after_extrusion:
             dead.add(i)
     return fold, dead
+
+
+def _first_live(lines: np.ndarray, dead: set) -> int | None:
+    """The first of these line numbers that is not a dead travel."""
+    for i in lines:
+        if int(i) not in dead:
+            return int(i)
+    return None
 
 
 def _distinct_paths(items: list) -> np.ndarray:
