@@ -8,9 +8,10 @@ Jobs come from bench/make_jobs.py (bench/out/<mesh>.stl + <mesh>_h*_n*_prusa.gco
 runs the same engine twice in one process, in place (no reordering) and ordered, and prints side
 by side: the ordering's time per layer (p50/p99/max against order.time_budget), its CPU total
 against the core stage (a whole `process_file` run without ordering, --no-reorder --no-check;
-issue 3's target: <= 0.5), the added time against the anti-aliasing alone, seams per layer for
-the slicer's order, the greedy start and the search's result, and the checker's ploughs and drags
-per 10k samples for both outputs (GCodeZAA, measured on a 60 mm dome: 120 / 1370 per 10k;
+issue 3's target: <= 0.5) and what the ordered pass costs beyond the in-place one (the ordering
+plus the writer's extra travels and pieces) against the same core stage, the added time against
+the anti-aliasing alone, seams per layer for the slicer's order, the greedy start and the
+search's result, and the checker's ploughs and drags per 10k samples for both outputs (GCodeZAA, measured on a 60 mm dome: 120 / 1370 per 10k;
 target <= 5 / 5).
 """
 from __future__ import annotations
@@ -145,6 +146,8 @@ def report(name: str, r: dict) -> list[str]:
         f"(passes: in place {a['cpu']:.2f} s, ordered {o['cpu']:.2f} s CPU)",
         f"  vs the core stage     order CPU {r['cpu_order'].sum() / 1e3:.2f} s = {r['cpu_order'].sum() / 1e3 / r['cpu_core']:.2f} x "
         f"process_file --no-reorder --no-check ({r['cpu_core']:.2f} s CPU; target <= 0.5)",
+        f"  added by ordering     {o['cpu'] - a['cpu']:.2f} s CPU (ordered pass - in place pass: the ordering, and the writer's "
+        f"travels and pieces) = {(o['cpu'] - a['cpu']) / r['cpu_core']:.2f} x the core stage",
         f"  time                  in place {a['total']:.2f} s, ordered {o['total']:.2f} s; added {added:.2f} s = "
         f"{added / max(core, 1e-9):.2f} x the anti-aliasing alone ({core:.2f} s); order alone {t_order.sum() / 1e3:.2f} s",
         f"  subpaths              {sum(p.get('subpaths', 0) for p in touched):,} from "
