@@ -131,7 +131,7 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
                 tau: float, alpha_deg: float, tol: float, chunk: int = 256, lookback: int = 20000, detail: bool = False,
                 drags: bool = True, linear: list | None = None, query: np.ndarray | None = None,
                 rise: float | None = None, batch: bool = True, fixed: np.ndarray | None = None,
-                floor: float = 0.0) -> dict:
+                floor: float = 0.0, cap: float = np.inf) -> dict:
     """Ploughs and drags of moves p0[i] -> p1[i] ((n,3), rows in print order).
 
     Queries are processed in chunks of consecutive samples; each chunk is compared with the
@@ -179,7 +179,7 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
         # higher there), never of a pair on a bead that can move.
         fx = np.asarray(fixed, bool)[ei]
         pure = fx & ((prev_seg < 0) | fx[np.maximum(prev_seg, 0)]) & ((next_seg < 0) | fx[np.maximum(next_seg, 0)])
-        bead_hi = np.where(pure, btop, np.inf)
+        bead_hi = np.where(pure, btop, np.maximum(btop, cap))
         if len(qe):
             # Such a bead no higher than that over the lowest tip has no pair with any sample:
             # it need not be in the grid at all.

@@ -176,7 +176,8 @@ def _settle(program: Program, items: list, paths: PathSet, params: Params, tol: 
     # Source lines never move: a pair of a source bead (among source beads) no higher than
     # tol - margin above the tip's move can never plough, and is not paired.
     check_moves(p0, p1, ext, trav | (far & ext), params.w, params.tau, params.alpha_deg, -1.0,
-                drags=False, linear=lin, query=query, rise=rise, fixed=vtx < 0, floor=tol - _MARGIN)
+                drags=False, linear=lin, query=query, rise=rise, fixed=vtx < 0, floor=tol - _MARGIN,
+                cap=top)
     if not lin:
         return 0
     qr, br, ts, uq, d, sample = (np.concatenate(x) for x in zip(*lin))

@@ -153,6 +153,35 @@ def test_the_settles_grid_of_some_beads_gives_the_pairs_of_all(layers, monkeypat
             assert np.array_equal(a, b)
 
 
+def test_the_settles_cap_leaves_out_only_pairs_that_never_plough(layers, monkeypatch):
+    """Beads the lift may raise never go above the layer's slab (cap): a pair whose tip is
+    already within the floor of that is left out. The settle then lifts the same vertices by
+    the same heights and counts the same ploughs as with every pair, and leaves pairs out."""
+    real = lift.check_moves
+    counts = {}
+
+    def run(cap_on):
+        def counted(*args, **kwargs):
+            if not cap_on:
+                kwargs["cap"] = np.inf
+            r = real(*args, **kwargs)
+            lin = kwargs.get("linear")
+            counts[cap_on] = counts.get(cap_on, 0) + (sum(len(x[0]) for x in lin) if lin else 0)
+            return r
+        monkeypatch.setattr(lift, "check_moves", counted)
+        out = []
+        for program, items, paths, params, tol in layers:
+            ps = copy.deepcopy(paths)
+            st_ = lift.lift_ploughs(program, items, ps, params, tol)
+            out.append((ps.xyz.copy(), ps.delta.copy(), st_))
+        return out
+
+    capped, every = run(True), run(False)
+    for (xa, da, sa), (xb, db, sb) in zip(capped, every):
+        assert np.array_equal(xa, xb) and np.array_equal(da, db) and sa == sb
+    assert counts[True] < counts[False]
+
+
 box = st.tuples(st.floats(-20, 20), st.floats(-20, 20), st.floats(0, 6), st.floats(0, 6))
 
 
