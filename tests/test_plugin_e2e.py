@@ -160,9 +160,20 @@ def test_browser_shows_progress_result_and_settings(server):
             page.evaluate("$('a[href=\\'#tab_plugin_sublayer\\']').tab('show')")
             page.wait_for_selector("#sublayer_tab", state="visible")
 
+            # The bar exists only while the file is processed, which can be over before a poll
+            # of the page sees it: the page itself notes when one is shown.
+            page.evaluate("""() => {
+                window.__sublayerBarShown = false;
+                const tab = document.querySelector('#sublayer_tab');
+                const look = () => {
+                    const bar = tab.querySelector('.sublayer-progress');
+                    if (bar && bar.offsetParent !== null) window.__sublayerBarShown = true;
+                };
+                new MutationObserver(look).observe(tab, {subtree: true, childList: true, attributes: true});
+            }""")
             server.upload(os.path.join(MESHES, "dome.stl"), name="dome_ui.stl")
             server.upload(os.path.join(GCODE, "dome_h0.6_prusa_rel.gcode"), name="dome_ui.gcode")
-            page.wait_for_selector("#sublayer_tab .sublayer-progress", state="visible", timeout=30000)
+            page.wait_for_function("window.__sublayerBarShown === true", timeout=30000)
             page.wait_for_selector(".ui-pnotify:has-text('Anti-aliased dome_ui.gcode')", timeout=60000)
             assert "dome_ui.aa.gcode" in page.inner_text("#sublayer_tab .sublayer-results")
             page.wait_for_selector("#sublayer_tab .sublayer-progress", state="hidden")
