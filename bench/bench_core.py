@@ -4,7 +4,8 @@
 
 Every run is a fresh subprocess pinned to one CPU (os.sched_setaffinity, BLAS/OMP threads 1),
 so peak memory (ru_maxrss) is that job's own. Per stage: parse, mesh (load + place + caster
-build), anti-alias, order, write (emit + join + file), and the rest (layer split, per-layer
+build), anti-alias, order, write (emit, join and file, then the output parsed again for its print
+time and replayed by the nozzle checker), and the rest (layer split, per-layer
 bookkeeping). Stage times come from the pipeline's own timers, once with the wall clock and once
 with the process CPU clock (the timers' clock is swapped in the child), because the machine is
 shared: CPU time is the figure that survives other people's load. Best of --repeat per figure.
@@ -200,14 +201,17 @@ def table(results: dict, cli: dict, parse: dict) -> list[str]:
 
 
 def record(lines: list[str]) -> None:
+    """Put the table at the top of RESULTS.md's "## Core engine" section as a dated subsection:
+    the earlier runs and the notes written under them stay."""
     path = ROOT / "bench" / "RESULTS.md"
     text = path.read_text() if path.exists() else ""
-    section = "## Core engine\n\n" + "\n".join(lines).rstrip() + "\n"
-    m = re.search(r"^## Core engine\n.*?(?=^## |\Z)", text, flags=re.S | re.M)
+    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    block = f"### Recorded {stamp} (`bench/bench_core.py --record`)\n\n" + "\n".join(lines).rstrip() + "\n\n"
+    m = re.search(r"^## Core engine\n+", text, flags=re.M)
     if m:
-        text = text[:m.start()] + section + ("\n" if m.end() < len(text) else "") + text[m.end():]
+        text = text[:m.end()] + block + text[m.end():]
     else:
-        text = text.rstrip("\n") + "\n\n" + section
+        text = text.rstrip("\n") + "\n\n## Core engine\n\n" + block
     path.write_text(text)
 
 
@@ -265,7 +269,7 @@ def main() -> None:
         f"Each run is a fresh subprocess pinned to CPU {args.cpu} (`sched_setaffinity`, BLAS/OMP threads 1);"
         f" best of {args.repeat} per figure. Stage times are the pipeline's own timers, once on the CPU"
         " clock and once on the wall clock; with other jobs on the machine the **CPU** rows are the ones"
-        " to compare. \"mesh\" = load + place + caster build; \"write\" = emit + join + file; \"rest\" ="
+        " to compare. \"mesh\" = load + place + caster build; \"write\" = emit + join + file + the output's re-parse, print-time estimate and nozzle check; \"rest\" ="
         " layer split and per-layer bookkeeping. Imports are outside process_file; the CLI rows include"
         " them and the interpreter start.",
         "",
