@@ -402,19 +402,24 @@ _IDLE = re.compile(r"^\s*(?:;.*)?$|^G1\s+F\s*[\d.]+\s*(?:;.*)?$|^M(?:73|117)\b",
 
 
 # Only lines that begin "G1 E" or "G11" (any case) can be an unretract.
-_E_HEAD = re.compile(r"^(?:G1 E|G11)", re.I | re.M)
+_E_HEADS = ("G1 E", "G11")
 
 
-def _lines_matching(out: list[str], head: re.Pattern) -> list[int]:
-    """Indices of the lines a multi-line pattern matches at: one scan of the joined text (in C)
-    instead of a Python test per line; the few matches are counted back to their lines."""
-    text = "\n".join(out)
-    found, line, at = [], 0, 0
-    for m in head.finditer(text):
-        line += text.count("\n", at, m.start())
-        at = m.start()
-        found.append(line)
-    return found
+def _lines_starting(out: list[str], heads: tuple[str, ...]) -> list[int]:
+    """Indices of the lines whose upper-cased start is one of `heads`, in order: str.find on
+    the joined, upper-cased text (in C) instead of a Python test per line; the few matches
+    are counted back to their lines."""
+    text = "\n" + "\n".join(out).upper()
+    found = []
+    for head in heads:
+        key, line, at = "\n" + head, 0, 0
+        k = text.find(key)
+        while k >= 0:
+            line += text.count("\n", at, k)
+            at = k
+            found.append(line)
+            k = text.find(key, k + 1)
+    return sorted(found) if len(heads) > 1 else found
 
 
 def _drop_idle_unretracts(out: list[str]) -> list[str]:
@@ -423,7 +428,7 @@ def _drop_idle_unretracts(out: list[str]) -> list[str]:
     all: both go, the filament stays retracted. Relative E only (the caller checks)."""
     drop: dict[int, str | None] = {}
     n = len(out)
-    for i in _lines_matching(out, _E_HEAD):
+    for i in _lines_starting(out, _E_HEADS):
         line = out[i].rstrip("\r")
         m = _E_ONLY.match(line)
         fw = line.strip().upper() == "G11"
@@ -446,7 +451,16 @@ def _drop_idle_unretracts(out: list[str]) -> list[str]:
             drop[j] = f"G1 F{r.group(2)}" + ("\r" if out[j].endswith("\r") else "") if r.group(2) else None
     if not drop:
         return out
-    return [drop[k] if k in drop else line for k, line in enumerate(out) if k not in drop or drop[k] is not None]
+    # Rebuilt around the few lines that change.
+    res: list[str] = []
+    at = 0
+    for k in sorted(drop):
+        res.extend(out[at:k])
+        if drop[k] is not None:
+            res.append(drop[k])
+        at = k + 1
+    res.extend(out[at:])
+    return res
 
 
 def _source_travels(program: Program, plan: Plan, pset: PathSet) -> tuple[dict[int, float], set[int]]:
