@@ -185,6 +185,12 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
             # it need not be in the grid at all.
             use = bead_hi - np.minimum(p0[qe, 2], p1[qe, 2]).min() > floor - 1e-9
     # With the reach fixed, one grid over every bead serves all the chunks.
+    # A pair at a bead's end is measured from the end to its foot on the query's move, which
+    # lies within half a sample step of the sample that names it: the replay pairs samples
+    # that much farther than the nozzle's reach, or such a pair is found or not by where the
+    # samples fall (and by the chunk's reach). A caller that fixes `rise` sets its own margin
+    # (the lift's settle: the most any lift could raise a bead, far above the heights seen).
+    slack = step / 2.0 if rise is None else 0.0
     whole = None if rise is None else SegmentGrid(p0[ei, :2], p1[ei, :2], (tau + w) / 2.0 + rise * cot + 1e-6,
                                                   use=use)
     passes = (("ext", qe), ("travel", trav.nonzero()[0])) if drags else (("ext", qe),)
@@ -194,8 +200,9 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
             continue
         q, row_of, tq = _samples(p0[rows], p1[rows], step)
         level_on = bead_hi is not None and name == "ext"
-        if level_on:
-            q_low = np.minimum(p0[rows, 2], p1[rows, 2])[row_of]
+        # The lowest tip each sample's move reaches: a bead end is measured at its foot on the
+        # move, which can lie below the sample itself on a sloped move.
+        q_low = np.minimum(p0[rows, 2], p1[rows, 2])[row_of]
         res[f"{name}_samples"] = int(len(q))
         line_of = rows[row_of]
         if name == "ext":
@@ -214,9 +221,9 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
                 hi_k = ei.searchsorted(line_of[last])
                 # A pair counts only on a bead printed before its sample, and local_nearest looks
                 # at the next bead along: the first bead at or after the sample is the last one
-                # wanted (no later pair decides a verdict that counts), within the chunk's beads.
+                # wanted (no later pair decides a verdict that counts), its own segment included.
                 own = qseg_of if name == "ext" else ei.searchsorted(line_of)
-                below = np.minimum(own + 1, hi_k.repeat(chunk)[:n])
+                below = np.minimum(own + 1, hi_k.repeat(chunk)[:n] + 1)
                 qi, si, d, ts = whole.closest(q[:, :2], (tau + w) / 2.0 + rise * cot + 1e-6,
                                               level=(q_low, None, bead_hi, floor - 1e-9) if level_on else None,
                                               below=below)
@@ -231,8 +238,9 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
                 while True:
                     # Queries printed before every candidate bead cannot plough one: drop them
                     # (a chunk across a layer change), and the beads their low tips let in.
-                    zmin = q[c0:c1, 2].min()
-                    cand = lo + (btop[lo:hi] > zmin + tol).nonzero()[0]
+                    zmin = q_low[c0:c1].min()
+                    # (Less a hair: a depth a rounding over tol must find its bead here.)
+                    cand = lo + (btop[lo:hi] > zmin + tol - 1e-9).nonzero()[0]
                     if len(cand) == 0:
                         break
                     skip = int(line_of[c0:c1].searchsorted(ei[cand[0]], "right"))
@@ -247,11 +255,13 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
                 # A candidate's neighbours along its strand, however low, let local_nearest see
                 # where the strand's nearest point really is (else the count depends on chunking).
                 nb = np.concatenate([prev_seg[cand], next_seg[cand]])
-                nb = nb[(nb >= 0) & (nb < hi)]
+                # (The last sample's own segment too: next to its sample's nearest point on the
+                # strand, an earlier bead's clamped end is that segment's, not a neighbour's.)
+                nb = nb[(nb >= 0) & (nb <= hi) & (nb < len(ei))]
                 cand = np.union1d(cand, nb)
                 cq = q[c0:c1]
                 up = min(float(btop[cand].max() - zmin), 2.0) if rise is None else rise
-                reach = (tau + w) / 2.0 + up * cot + 1e-6
+                reach = (tau + w) / 2.0 + up * cot + slack + 1e-6
                 # Beads whose box is beyond reach of the chunk's box have no pairs: leave them out
                 # before the grid is built (the lookback holds thousands of rows).
                 qlo = cq[:, :2].min(axis=0) - reach

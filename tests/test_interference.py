@@ -202,6 +202,28 @@ def test_each_ploughing_sample_is_counted_once(seed, n, batch):
                 assert r[f"{key[:-1]}_max"] >= max(dp for _, _, dp in pairs)
 
 
+@settings(max_examples=150, deadline=None)
+@given(st.integers(0, 10_000), st.integers(2, 40), st.sampled_from([0.0, 0.05, 0.2]))
+def test_the_counts_do_not_depend_on_the_chunks(seed, n, tol):
+    """The replay pairs its samples chunk by chunk, each chunk within the reach its own beads
+    allow: the ploughs and drags counted are the same for any chunk size. (A bead's end is
+    measured to its foot on the query's move, up to half a sample step from the sample: the
+    reach must allow for it.)"""
+    import numpy as np
+    from sublayer.core.interference import check_moves
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform(0, 4, (n + 1, 2))
+    z = 1.0 + np.round(rng.uniform(0, 0.3, n + 1), 2) * (rng.random(n + 1) < 0.6)
+    p0 = np.column_stack([pts[:-1], z[:-1]])
+    p1 = np.column_stack([pts[1:], z[1:]])
+    ext = rng.random(n) < 0.8
+    got = []
+    for chunk in (1, 4, 256):
+        r = check_moves(p0, p1, ext, ~ext, P.w, P.tau, P.alpha_deg, tol, chunk=chunk)
+        got.append((r["ploughs"], r["drags"]))
+    assert got[0] == got[1] == got[2]
+
+
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.tuples(_coord, _coord, _coord, _coord, st.floats(0, 1), st.floats(0, 1)), min_size=1, max_size=30),
        st.lists(st.tuples(_coord, _coord, st.floats(0, 1)), min_size=1, max_size=40),
