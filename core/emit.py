@@ -88,7 +88,7 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
     out: list[str] = []
     st = PrinterState(state.z, state.e, state.f)
     lines = program.lines
-    kind, moved_xy = program.kind, program.moved_xy
+    moved_xy = program.moved_xy
     crlf = program.crlf
     layer_z = ps.z
     pset = plan.paths if plan.paths is not None else ps
@@ -161,49 +161,7 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
             settle(t - 1, *printer())
 
     fold, dead = _source_travels(program, plan, pset)
-    # Lifts for the travels the writer will make, in one query: to each reordered path, and
-    # back onto the source's track at the first move of a span after one or after a gap. Each starts where
-    # the item before it left the printer, and is used only if the printer is there (any other
-    # travel is asked for on its own).
-    planned: dict = {}
-    if beads.grid is not None:
-        here = None
-        keys, starts, ends, before = [], [], [], []
-        for k, it in enumerate(plan.items):
-            if it[0] == "src":
-                kd = kind[it[1]:it[2]]
-                mv = ((kd == MOVE) | (kd == ARC)).nonzero()[0] + it[1]
-                prev = plan.items[k - 1] if k else None
-                # After a reordered path, or lines left out, the printer may be off the source's track.
-                off_track = prev is not None and ((prev[0] == "path" and prev[2]) or (prev[0] == "src" and prev[2] != it[1]))
-                if off_track and here is not None:
-                    # (A dead travel leaves the printer where it is.)
-                    first = _first_live(mv[moved_xy[mv]], dead)
-                    if first is not None:
-                        if kind[first] == MOVE and program.de[first] <= 1e-9 and _XY_BOTH.search(_code_upper(lines[first])):
-                            keys.append(("src", first))
-                            ends.append(tuple(program.xyz[first, :2]))
-                        else:
-                            keys.append((k, tuple(program.start_xyz[first, :2])))
-                            ends.append(keys[-1][1])
-                        starts.append(here)
-                        before.append(k)
-                last = _first_live(mv[::-1], dead)
-                if last is not None:
-                    here = tuple(program.xyz[last, :2])
-            else:
-                sl = pset.path(it[1])
-                if sl.stop > sl.start:
-                    if it[2] and here is not None:
-                        to = tuple(pset.xyz[sl.start, :2])
-                        keys.append((k, to))
-                        starts.append(here)
-                        ends.append(to)
-                        before.append(k)
-                    here = tuple(pset.xyz[sl.stop - 1, :2])
-        if keys:
-            got = beads.need(np.array(starts), np.array(ends), np.array(before))
-            planned = {key: (st_, float(v)) for key, st_, v in zip(keys, starts, got)}
+    planned = _planned_travels(program, plan, pset, beads, dead)
 
     def go_to(xyz_to: tuple, pos: int) -> None:
         """The writer's own travel from where the printer is to xyz_to."""
@@ -556,6 +514,57 @@ def _source_travels(program: Program, plan: Plan, pset: PathSet) -> tuple[dict[i
         if not after_extrusion:
             dead.add(i)
     return fold, dead
+
+
+def _planned_travels(program: Program, plan: Plan, pset: PathSet, beads: travel_mod.Beads,
+                     dead: set) -> dict:
+    """Lifts for the travels the writer will make, in one query: to each reordered path, and
+    back onto the source's track at the first move of a span after one or after a gap. Each
+    starts where the item before it left the printer. Returns {key: (start, need)} with key
+    (item position, end XY) for a writer's travel and ("src", line) for a source travel; the
+    writer uses an entry only if the printer is at its start (any other travel is asked for on
+    its own)."""
+    if beads.grid is None:
+        return {}
+    kind, moved_xy, lines = program.kind, program.moved_xy, program.lines
+    here = None
+    keys, starts, ends, before = [], [], [], []
+    for k, it in enumerate(plan.items):
+        if it[0] == "src":
+            kd = kind[it[1]:it[2]]
+            mv = ((kd == MOVE) | (kd == ARC)).nonzero()[0] + it[1]
+            prev = plan.items[k - 1] if k else None
+            # After a reordered path, or lines left out, the printer may be off the source's track.
+            off_track = prev is not None and ((prev[0] == "path" and prev[2]) or (prev[0] == "src" and prev[2] != it[1]))
+            if off_track and here is not None:
+                # (A dead travel leaves the printer where it is.)
+                first = _first_live(mv[moved_xy[mv]], dead)
+                if first is not None:
+                    if kind[first] == MOVE and program.de[first] <= 1e-9 and _XY_BOTH.search(_code_upper(lines[first])):
+                        keys.append(("src", first))
+                        ends.append(tuple(program.xyz[first, :2]))
+                    else:
+                        keys.append((k, tuple(program.start_xyz[first, :2])))
+                        ends.append(keys[-1][1])
+                    starts.append(here)
+                    before.append(k)
+            last = _first_live(mv[::-1], dead)
+            if last is not None:
+                here = tuple(program.xyz[last, :2])
+        else:
+            sl = pset.path(it[1])
+            if sl.stop > sl.start:
+                if it[2] and here is not None:
+                    to = tuple(pset.xyz[sl.start, :2])
+                    keys.append((k, to))
+                    starts.append(here)
+                    ends.append(to)
+                    before.append(k)
+                here = tuple(pset.xyz[sl.stop - 1, :2])
+    if not keys:
+        return {}
+    got = beads.need(np.array(starts), np.array(ends), np.array(before))
+    return {key: (st_, float(v)) for key, st_, v in zip(keys, starts, got)}
 
 
 def _first_live(lines: np.ndarray, dead: set) -> int | None:
