@@ -128,7 +128,7 @@ def _samples(a: np.ndarray, b: np.ndarray, step: float) -> tuple[np.ndarray, np.
 
 
 def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarray, w: float,
-                tau: float, alpha_deg: float, tol: float, chunk: int = 256, lookback: int = 20000, detail: bool = False,
+                tau: float, alpha_deg: float, tol: float, chunk: int = 512, lookback: int = 20000, detail: bool = False,
                 drags: bool = True, linear: list | None = None, query: np.ndarray | None = None,
                 rise: float | None = None, batch: bool = True, fixed: np.ndarray | None = None,
                 floor: float = 0.0, cap: float = np.inf) -> dict:
@@ -136,7 +136,9 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
 
     Queries are processed in chunks of consecutive samples; each chunk is compared with the
     earlier beads whose top is above the chunk's lowest tip (lower beads can never be ploughed),
-    which keeps the whole-file replay to a few vectorised queries. Only the last `lookback`
+    which keeps the whole-file replay to a few vectorised queries; the counts, and the deepest
+    pair among beads rising more than tol over the move's lowest tip (plough_max, drag_max),
+    do not depend on the chunk size. Only the last `lookback`
     extrusion moves before a chunk are looked at: layers go up, so older beads are lower.
     drags=False skips the travel samples (travels then only separate strands). A `linear`
     list receives, per chunk, every extrusion pair compared: (query row, bead row, bead
@@ -340,8 +342,11 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
                 head = np.concatenate([[0], (qi[1:] != qi[:-1]).nonzero()[0] + 1])
                 worst[qi[head]] = np.maximum.reduceat(depth, head)
             res[key] += int((worst > tol).sum())
-            if len(depth):
-                res[f"{key[:-1]}_max"] = max(res[f"{key[:-1]}_max"], float(depth.max()))
+            # The deepest among the beads rising more than tol over the move's lowest tip: every
+            # chunking compares those (which lower pairs a chunk looks at depends on its beads).
+            elig = (btop[si] > q_low[c0 + qi] + tol - 1e-9).nonzero()[0]
+            if len(elig):
+                res[f"{key[:-1]}_max"] = max(res[f"{key[:-1]}_max"], float(depth[elig].max()))
     return res
 
 

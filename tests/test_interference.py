@@ -7,7 +7,7 @@ import math
 from pathlib import Path
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from sublayer.core.antialias import Params
@@ -204,9 +204,14 @@ def test_each_ploughing_sample_is_counted_once(seed, n, batch):
 
 @settings(max_examples=150, deadline=None)
 @given(st.integers(0, 10_000), st.integers(2, 40), st.sampled_from([0.0, 0.05, 0.2]))
+# Draws where a chunk of 1 compares a lower bead that a chunk of 256 leaves out (rare in random
+# strands): the deepest figures must not see it.
+@example(300, 10, 0.05)
+@example(952, 10, 0.05)
 def test_the_counts_do_not_depend_on_the_chunks(seed, n, tol):
     """The replay pairs its samples chunk by chunk, each chunk within the reach its own beads
-    allow: the ploughs and drags counted are the same for any chunk size. (A bead's end is
+    allow: the ploughs and drags counted, and the deepest of each, are the same for any chunk
+    size. (A bead's end is
     measured to its foot on the query's move, up to half a sample step from the sample: the
     reach must allow for it.)"""
     import numpy as np
@@ -220,7 +225,7 @@ def test_the_counts_do_not_depend_on_the_chunks(seed, n, tol):
     got = []
     for chunk in (1, 4, 256):
         r = check_moves(p0, p1, ext, ~ext, P.w, P.tau, P.alpha_deg, tol, chunk=chunk)
-        got.append((r["ploughs"], r["drags"]))
+        got.append((r["ploughs"], r["drags"], r["plough_max"], r["drag_max"]))
     assert got[0] == got[1] == got[2]
 
 
