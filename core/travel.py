@@ -124,7 +124,7 @@ SKIM = 0.005
 def lift_to(base_z: float, need_z: float, clearance: float) -> float:
     """Tip Z for a travel that would run at base_z: unchanged when nothing in reach is higher
     (within SKIM), else the clearance above what is."""
-    if not np.isfinite(need_z) or need_z <= base_z + SKIM:
+    if not math.isfinite(need_z) or need_z <= base_z + SKIM:
         return base_z
     return max(base_z, need_z + clearance)
 
