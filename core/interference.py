@@ -188,12 +188,11 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
             use = bead_hi - np.minimum(p0[qe, 2], p1[qe, 2]).min() > floor - 1e-9
     # With the reach fixed, one grid over every bead serves all the chunks.
     # A pair at a bead's end is measured from the end to its foot on the query's move, which
-    # lies within half a sample step of the sample that names it: the replay pairs samples
-    # that much farther than the nozzle's reach, or such a pair is found or not by where the
-    # samples fall (and by the chunk's reach). A caller that fixes `rise` sets its own margin
-    # (the lift's settle: the most any lift could raise a bead, far above the heights seen).
-    slack = step / 2.0 if rise is None else 0.0
-    whole = None if rise is None else SegmentGrid(p0[ei, :2], p1[ei, :2], (tau + w) / 2.0 + rise * cot + 1e-6,
+    # lies within half a sample step of the sample that names it: samples are paired that much
+    # farther than the nozzle's reach, or such a pair is found or not by where the samples fall
+    # (and, chunk by chunk, by each chunk's reach).
+    slack = step / 2.0
+    whole = None if rise is None else SegmentGrid(p0[ei, :2], p1[ei, :2], (tau + w) / 2.0 + rise * cot + slack + 1e-6,
                                                   use=use)
     passes = (("ext", qe), ("travel", trav.nonzero()[0])) if drags else (("ext", qe),)
     for name, rows in passes:
@@ -226,7 +225,7 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
                 # wanted (no later pair decides a verdict that counts), its own segment included.
                 own = qseg_of if name == "ext" else ei.searchsorted(line_of)
                 below = np.minimum(own + 1, hi_k.repeat(chunk)[:n] + 1)
-                qi, si, d, ts = whole.closest(q[:, :2], (tau + w) / 2.0 + rise * cot + 1e-6,
+                qi, si, d, ts = whole.closest(q[:, :2], (tau + w) / 2.0 + rise * cot + slack + 1e-6,
                                               level=(q_low, None, bead_hi, floor - 1e-9) if level_on else None,
                                               below=below)
                 yield 0, n, qi, si, d, ts
