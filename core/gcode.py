@@ -582,6 +582,12 @@ class MoveText:
 
 
 def join(lines: Iterable[str], crlf: bool = False) -> str:
+    """The lines as text. With crlf, a line the writer made without its CR gets one; the empty
+    remainder after a file's last newline (split_lines keeps it) stays empty, or a CRLF file
+    would end in a stray CR."""
     if crlf:
-        return "\n".join(l if l.endswith("\r") else l + "\r" for l in lines)
+        lines = list(lines)
+        tail = [""] if lines and lines[-1] == "" else []
+        body = lines[:-1] if tail else lines
+        return "\n".join([l if l.endswith("\r") else l + "\r" for l in body] + tail)
     return "\n".join(lines)

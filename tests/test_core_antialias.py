@@ -140,8 +140,9 @@ def test_untouched_lines_verbatim_and_e_consistent(job):
     assert sorted(np.round(retr_in, 4)) == sorted(np.round(retr_out, 4))
 
 
-def test_no_engine_is_byte_identical():
-    text = (ROOT / "fixtures/gcode/wedge10_h0.6_prusa_rel.gcode").read_text()
+@pytest.mark.parametrize("newline", ["\n", "\r\n"], ids=["lf", "crlf"])
+def test_no_engine_is_byte_identical(newline):
+    text = (ROOT / "fixtures/gcode/wedge10_h0.6_prusa_rel.gcode").read_text().replace("\n", newline)
     prog = gcode.parse(text)
     out, _ = pipeline.process_program(prog, None)
     assert gcode.join(out, prog.crlf) == text
