@@ -26,7 +26,7 @@ def stable_order(key: np.ndarray, n: int) -> np.ndarray:
 
 class PointGrid:
     """Points in cells one radius wide. rank (a non-negative integer per point): a cell's points
-    are held in ascending rank, so that within(before=) takes only the points ranked below a
+    are held in ascending rank, so that within(below=) takes only the points ranked below a
     bound without looking at the others."""
 
     def __init__(self, xy: np.ndarray, values: np.ndarray, radius: float, rank: np.ndarray | None = None) -> None:

@@ -149,6 +149,26 @@ def test_point_grid_pairs_are_every_point_within_the_radius_once(pts, qs, r):
     assert got == want
 
 
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.tuples(_coord, _coord, st.integers(0, 6)), min_size=0, max_size=40),
+       st.lists(st.tuples(_coord, _coord, st.integers(-1, 8)), min_size=0, max_size=40), st.floats(0.05, 8.0))
+def test_point_grid_within_below_is_the_pairs_ranked_below_their_bound(pts, qs, r):
+    """within(q, r, below) on a grid with ranks: every point within r whose rank is below its
+    query's bound, each once, with its distance (the travel lift's beads printed before)."""
+    import numpy as np
+    from sublayer.core.spatial import PointGrid
+    p = np.asarray([x[:2] for x in pts], float).reshape(-1, 2)
+    rank = np.asarray([x[2] for x in pts], np.int64)
+    q = np.asarray([x[:2] for x in qs], float).reshape(-1, 2)
+    below = np.asarray([x[2] for x in qs], np.int64)
+    qi, pi, d = PointGrid(p, np.zeros(len(p)), r, rank=rank).within(q, r, below=below)
+    got = sorted(zip(qi.tolist(), pi.tolist(), np.round(d, 9).tolist()))
+    want = sorted((i, j, round(float(np.hypot(*(q[i] - p[j]))), 9)) for i in range(len(q)) for j in range(len(p))
+                  if ((q[i] - p[j]) ** 2).sum() <= r * r and rank[j] < below[i])
+    assert [g[:2] for g in got] == [w[:2] for w in want]
+    assert np.allclose([g[2] for g in got], [w[2] for w in want], rtol=0, atol=1e-9)
+
+
 @settings(max_examples=40, deadline=None)
 @given(st.lists(st.tuples(_coord, _coord), min_size=2, max_size=30),
        st.lists(st.tuples(_coord, _coord), min_size=1, max_size=20), st.floats(0.5, 10.0),
