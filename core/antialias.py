@@ -13,7 +13,7 @@ import numpy as np
 
 from .arcs import arc_polyline
 from .gcode import ARC, MOVE, Program
-from .spatial import PointGrid, sample_segments
+from .spatial import PointGrid, ranges, sample_segments
 
 
 @dataclass(frozen=True)
@@ -203,7 +203,7 @@ def displace(program: Program, a: int, b: int, z: float, h: float, caster, param
 
     # Vertex layout per path: its start point, then every piece's end point.
     piece_seg = np.repeat(np.arange(len(idx)), pieces)
-    k_in_seg = np.arange(len(piece_seg)) - np.repeat(np.cumsum(pieces) - pieces, pieces)
+    k_in_seg = ranges(0, pieces)
     t = (k_in_seg + 1) / pieces[piece_seg]
     pts = start[piece_seg] + (end[piece_seg] - start[piece_seg]) * t[:, None]
     if arcs:

@@ -163,14 +163,18 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
     fold, dead = _source_travels(program, plan, pset)
     planned = _planned_travels(program, plan, pset, beads, dead)
 
+    def need_of(key: tuple, xy: tuple, to, pos: int) -> float:
+        """Beads.need of the travel xy -> to at plan position pos: the planned one when it
+        starts where the printer is, else asked alone."""
+        hit = planned.get(key)
+        if hit is not None and abs(hit[0][0] - xy[0]) < 1e-9 and abs(hit[0][1] - xy[1]) < 1e-9:
+            return hit[1]
+        return beads.need(np.array([xy]), np.array([to]), pos)[0]
+
     def go_to(xyz_to: tuple, pos: int) -> None:
         """The writer's own travel from where the printer is to xyz_to."""
         z, e, f, xy = printer()
-        hit = planned.get((pos, tuple(xyz_to[:2])))
-        if hit is not None and abs(hit[0][0] - xy[0]) < 1e-9 and abs(hit[0][1] - xy[1]) < 1e-9:
-            need = hit[1]
-        else:
-            need = beads.need(np.array([xy]), np.array([xyz_to[:2]]), pos)[0]
+        need = need_of((pos, tuple(xyz_to[:2])), xy, xyz_to[:2], pos)
         text, f_after = travel_mod.travel_lines((xy[0], xy[1], z), xyz_to, need, rel_at(cur["line"]),
                                                 e, travel_mod.infer(program), f, layer_z, params.clearance)
         for t in text:
@@ -208,11 +212,7 @@ def write_layer(program: Program, a: int, b: int, ps: PathSet, plan: Plan, param
                     if moved and not extruding and cur["xy"] is not None and beads.grid is not None:
                         # The printer is not where the source thinks (a path was moved away):
                         # this travel starts from where the printer is.
-                        hit = planned.get(("src", i))
-                        if hit is not None and abs(hit[0][0] - cur["xy"][0]) < 1e-9 and abs(hit[0][1] - cur["xy"][1]) < 1e-9:
-                            got = hit[1]
-                        else:
-                            got = beads.need(np.array([cur["xy"]]), np.array([program.xyz[i, :2]]), pos)[0]
+                        got = need_of(("src", i), cur["xy"], program.xyz[i, :2], pos)
                         need = float(got) if np.isfinite(got) else None
                     if not moved and not program.has_z[i]:
                         pass                # E or F only: at whatever Z the printer is

@@ -15,6 +15,7 @@ import numpy as np
 
 from . import gcode_scan
 from .errors import GcodeError
+from .spatial import ranges
 
 # Line kinds.
 OTHER, MOVE, ARC, SETPOS, FW_RETRACT, FW_UNRETRACT, HOME = range(7)
@@ -534,7 +535,7 @@ class MoveText:
         # The used polylines' vertices, one run each; at[k]: where polyline k's run begins.
         self.at = np.full(len(off) - 1, -1, np.int64)
         self.at[ks] = cnt.cumsum() - cnt
-        rows = (off[ks] - cnt.cumsum() + cnt).repeat(cnt) + np.arange(int(cnt.sum()))
+        rows = ranges(off[ks], cnt)
         self.off = off
         self.e = np.asarray(e, float)[rows]
         q = np.round(np.asarray(xyz, float)[rows], 3)

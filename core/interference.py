@@ -24,7 +24,7 @@ import math
 
 import numpy as np
 
-from .spatial import SegmentGrid
+from .spatial import SegmentGrid, ranges
 
 
 def eps(w: float, tau: float, alpha_deg: float, dh: float) -> float:
@@ -122,8 +122,7 @@ def _samples(a: np.ndarray, b: np.ndarray, step: float) -> tuple[np.ndarray, np.
     ln = xy_length(b[:, :2] - a[:, :2])
     n = np.maximum(1, np.ceil(ln / step).astype(np.int64))
     row = (np.arange(len(a))).repeat(n)
-    k = np.arange(n.sum()) - (n.cumsum() - n).repeat(n)
-    t = (k + 0.5) / n[row]
+    t = (ranges(0, n) + 0.5) / n[row]
     return a[row] + (b - a)[row] * t[:, None], row, t
 
 
@@ -138,8 +137,8 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
     earlier beads whose top is above the chunk's lowest tip (lower beads can never be ploughed),
     which keeps the whole-file replay to a few vectorised queries; the counts, and the deepest
     pair among beads rising more than tol over the move's lowest tip (plough_max, drag_max),
-    do not depend on the chunk size. Only the last `lookback`
-    extrusion moves before a chunk are looked at: layers go up, so older beads are lower.
+    do not depend on the chunk size. Only the last `lookback` extrusion moves before a chunk
+    are looked at: layers go up, so older beads are lower.
     drags=False skips the travel samples (travels then only separate strands). A `linear`
     list receives, per chunk, every extrusion pair compared: (query row, bead row, bead
     parameter, query parameter, distance, query sample). `query` (mask over rows) limits the
@@ -218,16 +217,13 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
             once with each pair held to its chunk's beads: the same pairs, not a pass a chunk."""
             n = len(q)
             if batch and whole is not None and len(ei) <= lookback and btop.min() > q[:, 2].max() + tol:
-                last = np.minimum(np.arange(0, n, chunk) + chunk, n) - 1
-                hi_k = ei.searchsorted(line_of[last])
                 # A pair counts only on a bead printed before its sample, and local_nearest looks
-                # at the next bead along: the first bead at or after the sample is the last one
-                # wanted (no later pair decides a verdict that counts), its own segment included.
+                # at the next bead along: the first bead at or after the sample (its own segment)
+                # is the last one wanted, as in every chunk (no later pair decides a verdict).
                 own = qseg_of if name == "ext" else ei.searchsorted(line_of)
-                below = np.minimum(own + 1, hi_k.repeat(chunk)[:n] + 1)
                 qi, si, d, ts = whole.closest(q[:, :2], (tau + w) / 2.0 + rise * cot + slack + 1e-6,
                                               level=(q_low, None, bead_hi, floor - 1e-9) if level_on else None,
-                                              below=below)
+                                              below=own + 1)
                 yield 0, n, qi, si, d, ts
                 return
             slo = np.minimum(p0[ei, :2], p1[ei, :2])

@@ -14,7 +14,7 @@ import numpy as np
 from .antialias import Params, PathSet
 from .gcode import ARC, MOVE, Program
 from .interference import check_moves, eps, surface_height, xy_length
-from .spatial import stable_order
+from .spatial import ranges, stable_order
 
 # The replay is held to the tolerance less this margin (mm), and a lifted vertex ends a little
 # below that again: the file's 3-decimal XYZ never tips a pair over the tolerance.
@@ -43,7 +43,7 @@ def layer_moves(program: Program, items: list, paths: PathSet) -> tuple:
     stop[~is_src] = paths.off[pi + 1]
     cnt = np.maximum(stop - first, 0)
     item = (np.arange(n_it)).repeat(cnt)
-    u = (first - cnt.cumsum() + cnt).repeat(cnt) + np.arange(int(cnt.sum()))
+    u = ranges(first, cnt)
     src_row = is_src[item]
     us = u[src_row]
     a, b = program.start_xyz[us], program.xyz[us]
@@ -193,15 +193,17 @@ def _settle(program: Program, items: list, paths: PathSet, params: Params, tol: 
     vq0, vq1 = np.maximum(vq - 1, 0), np.maximum(vq, 0)
     z = paths.xyz[:, 2]
 
-    def depth_of(k: np.ndarray) -> np.ndarray:
-        zb = np.where(src_b[k], zb_src[k], z[vb0[k]] + (z[vb1[k]] - z[vb0[k]]) * ts[k])
-        zt = np.where(src_q[k], zq_src[k], z[vq0[k]] + (z[vq1[k]] - z[vq0[k]]) * uq[k])
-        return zb - zt - surf[k]
+    def depth_of(k: np.ndarray | None = None) -> np.ndarray:
+        """Depth of pairs k at the current heights (None: every pair, without gathering every
+        array by the identity)."""
+        pick = (lambda x: x) if k is None else (lambda x: x[k])
+        b0, b1, q0, q1 = pick(vb0), pick(vb1), pick(vq0), pick(vq1)
+        zb = np.where(pick(src_b), pick(zb_src), z[b0] + (z[b1] - z[b0]) * pick(ts))
+        zt = np.where(pick(src_q), pick(zq_src), z[q0] + (z[q1] - z[q0]) * pick(uq))
+        return zb - zt - pick(surf)
 
     def ploughing() -> np.ndarray:
-        """depth_of(every pair) > tol - margin, without gathering every array by the identity."""
-        return (np.where(src_b, zb_src, z[vb0] + (z[vb1] - z[vb0]) * ts) -
-                np.where(src_q, zq_src, z[vq0] + (z[vq1] - z[vq0]) * uq) - surf) > tol - _MARGIN
+        return depth_of() > tol - _MARGIN
 
     over = ploughing()
     if not over[fix].any():
@@ -239,7 +241,7 @@ def _settle(program: Program, items: list, paths: PathSet, params: Params, tol: 
         # other keeps rising until the pair is mended.
         # (Marked over all pairs, not sorted: the same ascending list, each once.)
         mark = np.zeros(len(qr), bool)
-        mark[pair_of_v[(lo - n.cumsum() + n).repeat(n) + np.arange(int(n.sum()))]] = True
+        mark[pair_of_v[ranges(lo, n)]] = True
         mark[mend] = True
         active = (mark & fix).nonzero()[0]
     else:

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import SublayerError
+from .spatial import ranges
 
 __all__ = [
     "MeshError",
@@ -435,7 +436,7 @@ def section_extents(vertices: np.ndarray, faces: np.ndarray, zs: np.ndarray) -> 
         stop = max(int(np.searchsorted(ends, base + _PAIR_CHUNK, side="right")), start + 1)
         c = count[start:stop]
         edge = np.repeat(np.arange(start, stop), c)
-        within = np.arange(len(edge)) - np.repeat(np.cumsum(c) - c, c)
+        within = ranges(0, c)
         layer = first[edge] + within  # index into zsorted
         pa, pb = a[edge], b[edge]
         dz = pb[:, 2] - pa[:, 2]

@@ -36,7 +36,7 @@ from . import emit, interference, lift
 from .antialias import Params, PathSet, path_of_vertex
 from .gcode import ARC, MOVE, Program
 from .seams import Contour, SearchResult, search, seam_count
-from .spatial import PointGrid, SegmentGrid, stable_order
+from .spatial import PointGrid, SegmentGrid, ranges, stable_order
 
 DEFAULTS = {"enabled": True, "time_budget": 100, "seam_distance": 4.0,
             "reverse_perimeters": False, "plough_tolerance": 0.02, "min_piece": 2.0,
@@ -120,7 +120,7 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     if len(paths) == 0 or counts.sum() == 0:
         return np.zeros(0), z, np.zeros(0), np.zeros(0), np.zeros(0)
     starts = off[:-1][paths]
-    verts = starts.repeat(counts) + (np.arange(counts.sum()) - (counts.cumsum() - counts).repeat(counts))
+    verts = ranges(starts, counts)
     path_of_v = path_of_vertex(off)
     nv = len(path_of_v)
     chosen = np.zeros(nv + 1, bool)

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .spatial import ranges
+
 # |unit normal z| at or below this: the triangle is vertical (a segment seen from above), skipped.
 VERTICAL_NZ = 1e-9
 # Cap on grid entries (int32 triangle ids): the grid is coarsened until it fits.
@@ -97,7 +99,7 @@ def segmented_nearest(seg: np.ndarray, absdz: np.ndarray) -> np.ndarray:
 def _expand(count: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For ranges of the given lengths: the owner of each element and its rank in its range."""
     owner = np.repeat(np.arange(len(count)), count)
-    return owner, np.arange(len(owner)) - np.repeat(np.cumsum(count) - count, count)
+    return owner, ranges(0, count)
 
 
 class NumpyCaster:

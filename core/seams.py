@@ -19,7 +19,7 @@ from typing import Callable, NamedTuple
 import numpy as np
 
 from .antialias import PathSet
-from .spatial import PointGrid
+from .spatial import PointGrid, ranges
 
 _CONTOUR = ("external perimeter", "wall-outer", "outer wall")
 # The search's sizes: up to _WHOLE_ROW endpoints its distances are whole rows, kept (see
@@ -66,7 +66,7 @@ class Contour:
         a = (~is_last).nonzero()[0]
         nseg = np.maximum(1, np.ceil(np.linalg.norm(pts_in[a + 1] - pts_in[a], axis=1) / (w / 2)).astype(np.int64))
         seg = (np.arange(len(a))).repeat(nseg)
-        t = (np.arange(nseg.sum()) - (nseg.cumsum() - nseg).repeat(nseg)) / nseg[seg]
+        t = ranges(0, nseg) / nseg[seg]
         p0 = pts_in[a][seg]
         dense = p0 + (pts_in[a + 1][seg] - p0) * t[:, None]
         loop_of_seg = (np.arange(len(loops))).repeat(size - 1)[seg]
@@ -81,7 +81,7 @@ class Contour:
         closed = np.linalg.norm(full[d_start] - full[last_at], axis=1) < w
         m = np.where(closed & (n_dense > 3), n_dense - 1, n_dense)
         loop_of = (np.arange(len(loops))).repeat(m)
-        k = np.arange(int(m.sum())) - (m.cumsum() - m).repeat(m)
+        k = ranges(0, m)
         base = d_start[loop_of]
         mm = m[loop_of]
         pts = full[base + k]
@@ -131,7 +131,7 @@ def _densify(loop: np.ndarray, step: float) -> np.ndarray:
     a, b = loop[:-1], loop[1:]
     n = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / step).astype(np.int64))
     seg = (np.arange(len(a))).repeat(n)
-    t = (np.arange(n.sum()) - (n.cumsum() - n).repeat(n)) / n[seg]
+    t = ranges(0, n) / n[seg]
     return np.vstack([a[seg] + (b[seg] - a[seg]) * t[:, None], loop[-1:]])
 
 

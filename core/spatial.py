@@ -24,6 +24,12 @@ def stable_order(key: np.ndarray, n: int) -> np.ndarray:
     return key.argsort(kind="stable")
 
 
+def ranges(start, cnt: np.ndarray) -> np.ndarray:
+    """start[i], start[i] + 1, .., start[i] + cnt[i] - 1 for every i, concatenated (start may be
+    one integer for all): the rows of runs given by their first row and length, in one repeat."""
+    return (start - cnt.cumsum() + cnt).repeat(cnt) + np.arange(int(cnt.sum()))
+
+
 class PointGrid:
     """Points in cells one radius wide. rank (a non-negative integer per point): a cell's points
     are held in ascending rank, so that within(below=) takes only the points ranked below a
@@ -85,7 +91,7 @@ class PointGrid:
         if total == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         qi = (np.tile(np.arange(len(q)), 9)[ok]).repeat(cnt)
-        pi = self.order[(lo - cnt.cumsum() + cnt).repeat(cnt) + np.arange(total)]
+        pi = self.order[ranges(lo, cnt)]
         return qi, pi
 
     def _d2(self, q: np.ndarray, qi: np.ndarray, pi: np.ndarray) -> np.ndarray:
@@ -104,21 +110,19 @@ class PointGrid:
 
     def pairs(self, q: np.ndarray, radius: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """All (query index, point index) pairs closer than radius (<= the grid's radius)."""
-        r = self.radius if radius is None else float(radius)
-        q = np.asarray(q, float).reshape(-1, 2)
-        if len(self.xy) == 0 or len(q) == 0:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        qi, pi = self._candidates(q)
-        if len(qi) == 0:
-            return qi, pi
-        near = (self._d2(q, qi, pi) <= r * r).nonzero()[0]
-        return qi[near], pi[near]
+        qi, pi, _ = self._near(q, radius, None)
+        return qi, pi
 
     def within(self, q: np.ndarray, radius: float | None = None,
                below: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """pairs(q, radius) with the distance of each. below (one integer per query, on a grid
         made with ranks): only the points ranked below it, in (cell, rank) order within each
         query's block (the others are never looked at)."""
+        qi, pi, d2 = self._near(q, radius, below)
+        return qi, pi, np.sqrt(d2)
+
+    def _near(self, q: np.ndarray, radius: float | None, below: np.ndarray | None) -> tuple:
+        """(query, point, squared distance) of the pairs within radius."""
         r = self.radius if radius is None else float(radius)
         q = np.asarray(q, float).reshape(-1, 2)
         if len(self.xy) == 0 or len(q) == 0:
@@ -128,7 +132,7 @@ class PointGrid:
             return qi, pi, np.zeros(0)
         d2 = self._d2(q, qi, pi)
         near = (d2 <= r * r).nonzero()[0]
-        return qi[near], pi[near], np.sqrt(d2[near])
+        return qi[near], pi[near], d2[near]
 
     def max_within(self, q: np.ndarray, radius: float | None = None, default: float = -np.inf) -> np.ndarray:
         """Largest value among points within radius of each query (default where none)."""
@@ -150,8 +154,7 @@ def sample_segments(a: np.ndarray, b: np.ndarray, step: float) -> tuple[np.ndarr
     n = np.maximum(1, np.ceil(length / step).astype(np.int64))
     m = n + 1
     seg = (np.arange(len(a))).repeat(m)
-    t = np.arange(len(seg)) - (m.cumsum() - m).repeat(m)
-    t = t / n.repeat(m)
+    t = ranges(0, m) / n.repeat(m)
     # Per coordinate: gathers of (n, 2) rows cost several times more.
     pts = np.empty((len(seg), 2))
     pts[:, 0] = ax[seg] + dx[seg] * t
@@ -202,8 +205,7 @@ class SegmentGrid:
         i0, i1 = np.minimum(np.maximum(i0, 0), nx - 1), np.minimum(np.maximum(i1, 0), nx - 1)
         ncol = i1 - i0 + 1
         s = (np.arange(S)).repeat(ncol)
-        # i0[s] + (0 .. ncol[s] - 1), in one repeat.
-        col = (i0 - ncol.cumsum() + ncol).repeat(ncol) + np.arange(len(s))
+        col = ranges(i0, ncol)             # i0[s] + (0 .. ncol[s] - 1)
         # The part of segment s whose X is within r of the column's strip.
         x0 = lo[0] + col * c - r
         x1 = x0 + c + 2 * r
@@ -220,7 +222,7 @@ class SegmentGrid:
         j1 = np.floor((np.maximum(y0, y1) + r - lo[1]) / c).astype(np.int64)
         j0, j1 = np.minimum(np.maximum(j0, 0), ny - 1), np.minimum(np.maximum(j1, 0), ny - 1)
         nrow = j1 - j0 + 1
-        k = (col * ny + j0 - nrow.cumsum() + nrow).repeat(nrow) + np.arange(int(nrow.sum()))
+        k = ranges(col * ny + j0, nrow)
         seg = s.repeat(nrow)
         # Stable: within a cell, segments stay in ascending order.
         o = stable_order(k, nx * ny)
@@ -271,7 +273,7 @@ class SegmentGrid:
             b = np.minimum(np.maximum(np.asarray(below, np.int64)[qidx], 0), S)
             cnt = (self._keys()).searchsorted(key * S + b) - lo
         qi = qidx.repeat(cnt)
-        si = self.seg[(lo - cnt.cumsum() + cnt).repeat(cnt) + np.arange(int(cnt.sum()))]
+        si = self.seg[ranges(lo, cnt)]
         return qi, si
 
     def closest(self, q: np.ndarray, radius: float | None = None,

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import SublayerError
+from .spatial import ranges
 from .arcs import arc_polyline
 from .gcode import ARC, Program
 
@@ -101,8 +102,7 @@ def _pieces(a: np.ndarray, b: np.ndarray, step: float) -> tuple[np.ndarray, np.n
     lxy = np.hypot(b[:, 0] - a[:, 0], b[:, 1] - a[:, 1])
     k = np.maximum(1, np.ceil(lxy / step).astype(np.int64))
     seg = np.repeat(np.arange(len(a)), k)
-    first = np.repeat(np.cumsum(k) - k, k)
-    t0 = (np.arange(k.sum()) - first) / np.repeat(k, k)
+    t0 = ranges(0, k) / np.repeat(k, k)
     t1 = t0 + 1.0 / np.repeat(k, k)
     d = b - a
     return a[seg] + d[seg] * t0[:, None], a[seg] + d[seg] * t1[:, None], seg
@@ -192,7 +192,7 @@ def _stamp(zf: np.ndarray, a: np.ndarray, b: np.ndarray, i0: np.ndarray, cnt: np
     if total == 0:
         return
     piece = np.repeat(np.arange(len(a)), ncell)
-    k = np.arange(total) - np.repeat(np.cumsum(ncell) - ncell, ncell)
+    k = ranges(0, ncell)
     ci = i0[piece, 0] + k // cnt[piece, 1]
     cj = i0[piece, 1] + k % cnt[piece, 1]
     px = lo[0] + (ci + 0.5) * cell
