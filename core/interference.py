@@ -221,9 +221,17 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
                 # at the next bead along: the first bead at or after the sample (its own segment)
                 # is the last one wanted, as in every chunk (no later pair decides a verdict).
                 own = qseg_of if name == "ext" else ei.searchsorted(line_of)
+                below = own + 1
+                if name == "ext":
+                    # The sample's own strand less than own_window behind it (most of its pairs)
+                    # is not looked at: the one-bead test below drops every pair there, and a
+                    # pair one of those hides in local_nearest is at their shared vertex, within
+                    # the window too.
+                    back = s0.searchsorted(arc_of - own_window + 1e-6, "right")
+                    below = np.minimum(below, np.maximum(back, path.searchsorted(path[own])))
                 qi, si, d, ts = whole.closest(q[:, :2], (tau + w) / 2.0 + rise * cot + slack + 1e-6,
                                               level=(q_low, None, bead_hi, floor - 1e-9) if level_on else None,
-                                              below=own + 1)
+                                              below=below)
                 yield 0, n, qi, si, d, ts
                 return
             slo = np.minimum(p0[ei, :2], p1[ei, :2])
