@@ -249,6 +249,35 @@ def test_the_counts_do_not_depend_on_the_chunks(seed, n, tol):
     assert got[0] == got[1] == got[2]
 
 
+@settings(max_examples=120, deadline=None)
+@given(st.integers(0, 10_000), st.integers(2, 60), st.floats(0.05, 1.5), st.floats(0.0, 0.4))
+def test_the_settles_batch_pairs_are_the_chunked_ones_on_random_strands(seed, n, step, floor):
+    """The lift's one batch (beads bounded by print order and, on a sample's own strand, to
+    those beyond the one-bead window behind it) gives the very pairs of the chunk-by-chunk
+    replay, in the same order: strands of short and long segments, breaks, fixed beads."""
+    import numpy as np
+    from sublayer.core.interference import check_moves
+    rng = np.random.default_rng(seed)
+    # A wandering strand: segments of about `step`, some much longer, heights around 1 mm.
+    ang = np.cumsum(rng.normal(0, 1.2, n))
+    ln = step * rng.uniform(0.2, 1.0, n) * np.where(rng.random(n) < 0.15, 6.0, 1.0)
+    pts = np.vstack([[0.0, 0.0], np.cumsum(np.column_stack([np.cos(ang), np.sin(ang)]) * ln[:, None], axis=0)])
+    z = 1.0 + np.round(rng.uniform(-0.15, 0.15, n + 1), 3)
+    p0 = np.column_stack([pts[:-1], z[:-1]])
+    p1 = np.column_stack([pts[1:], z[1:]])
+    ext = rng.random(n) < 0.85
+    fixed = rng.random(n) < 0.4
+    query = np.arange(n) >= int(rng.integers(0, n))
+    got = []
+    for batch in (True, False):
+        lin: list = []
+        check_moves(p0, p1, ext, ~ext, P.w, P.tau, P.alpha_deg, -1.0, drags=False, linear=lin, query=query,
+                    rise=0.4, fixed=fixed, floor=floor, cap=1.2, batch=batch)
+        got.append([np.concatenate(x) for x in zip(*lin)] if lin else [np.zeros(0)] * 6)
+    for a, b in zip(*got):
+        assert np.array_equal(a, b)
+
+
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.tuples(_coord, _coord, _coord, _coord, st.floats(0, 1), st.floats(0, 1)), min_size=1, max_size=30),
        st.lists(st.tuples(_coord, _coord, st.floats(0, 1)), min_size=1, max_size=40),
