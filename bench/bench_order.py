@@ -43,8 +43,8 @@ def jobs(filters: list[str]) -> list[tuple[Path, Path]]:
 
 # The ordering's stages, as order_layer calls them: (module attribute, label).
 STAGES = (("order.split_all", "split"), ("order.constraint_edges", "graph"), ("order.search", "search"),
-          ("order.lift.lift_ploughs", "lift"), ("order.orient", "orient"), ("order.self_plough", "self_plough"),
-          ("order.Contour", "contour"), ("order._near_paths", "near_paths"), ("order._pieces", "pieces"))
+          ("order.lift.lift_ploughs", "lift"), ("order.Contour", "contour"), ("order._near_paths", "near_paths"),
+          ("order._pieces", "pieces"))
 
 
 def stage_timers(cpu: dict) -> list:

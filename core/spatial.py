@@ -289,7 +289,7 @@ class SegmentGrid:
         key per segment) keeps the pairs whose keys are equal; level = (height per query, lowest
         and highest height per segment, h; lowest None: no segment is below its queries): pairs
         whose segment's heights all lie within h of the query's are left out (they are not
-        wanted: see order.interference_pairs); below (one integer per query): only the
+        wanted: see split.interference_pairs); below (one integer per query): only the
         segments numbered below it (see candidates)."""
         r = self.radius if radius is None else float(radius)
         q = np.asarray(q, float).reshape(-1, 2)

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sublayer.core import antialias, emit, interference, layers as layers_mod, lift, order, pipeline, seams
+from sublayer.core import antialias, emit, graph, interference, layers as layers_mod, lift, order, pipeline, seams, split
 from sublayer.core import mesh as mesh_mod
 from sublayer.core.antialias import Params
 from sublayer.core.config import defaults
@@ -174,14 +174,14 @@ def test_a_cycle_is_detected_broken_and_nothing_lost():
     cov = coverage(ext_segments(program, a, b), ext_segments(out, 0, len(out)))
     assert (cov == 1).all()
     # The graph functions themselves on the three paths: one cycle through all three.
-    runs = order.split_all(ps, np.arange(len(ps)), Params(), 0.02)
-    pieces, _ = order._pieces(ps, runs)
-    src, dst, _, w = order.constraint_edges(pieces, Params(), 0.01)
-    loops = order.sccs(len(pieces), src, dst)
+    runs = split.split_all(ps, np.arange(len(ps)), Params(), 0.02)
+    pieces, _ = split._pieces(ps, runs)
+    src, dst, _, w = graph.constraint_edges(pieces, Params(), 0.01)
+    loops = graph.sccs(len(pieces), src, dst)
     assert loops and max(len(c) for c in loops) >= 3
     h = np.array([pieces.xyz[pieces.path(j), 2].mean() for j in range(len(pieces))])
-    s2, d2, released = order.break_cycles(len(pieces), src, dst, h, w)
-    assert released >= 1 and not order.sccs(len(pieces), s2, d2)
+    s2, d2, released = graph.break_cycles(len(pieces), src, dst, h, w)
+    assert released >= 1 and not graph.sccs(len(pieces), s2, d2)
 
 
 def test_a_downhill_zigzag_is_turned_round_and_printed_uphill():
@@ -229,12 +229,12 @@ def test_search_orders_every_node_once_respecting_the_graph(g):
     src = np.array([u for u, _ in edges], np.int64)
     dst = np.array([v for _, v in edges], np.int64)
     height = np.arange(n, dtype=float)[::-1]
-    s2, d2, released = order.break_cycles(n, src, dst, height)
+    s2, d2, released = graph.break_cycles(n, src, dst, height)
     kept = set(zip(s2.tolist(), d2.tolist()))
     assert kept <= set(zip(src.tolist(), dst.tolist()))
-    if not order.sccs(n, src, dst):
+    if not graph.sccs(n, src, dst):
         assert released == 0 and len(kept) == len(set(edges))
-    assert not order.sccs(n, s2, d2)
+    assert not graph.sccs(n, s2, d2)
     res = seams.search(first, last, rev, cost, s2, d2, np.zeros(2), np.zeros((0, 2)), 4.0, 0.05,
                        max_expansions=200)
     nodes = [j for j, _ in res.order]
@@ -254,7 +254,7 @@ def _search_case(g, on_grid: bool):
     n = len(first)
     src = np.array([u for u, _ in edges], np.int64)
     dst = np.array([v for _, v in edges], np.int64)
-    s2, d2, _ = order.break_cycles(n, src, dst, np.arange(n, dtype=float))
+    s2, d2, _ = graph.break_cycles(n, src, dst, np.arange(n, dtype=float))
     return first, last, rev, cost, s2, d2, first[:1] + 0.5
 
 
@@ -444,11 +444,11 @@ def test_contour_angle_is_small_in_concave_corners():
 
 
 def test_reversal_follows_the_role():
-    assert order.reversible("top solid infill", False)
-    assert order.reversible("skin", False)
-    assert not order.reversible("external perimeter", False)
-    assert order.reversible("external perimeter", True)
-    assert not order.reversible("", False)
+    assert split.reversible("top solid infill", False)
+    assert split.reversible("skin", False)
+    assert not split.reversible("external perimeter", False)
+    assert split.reversible("external perimeter", True)
+    assert not split.reversible("", False)
 
 
 def test_the_lift_raises_a_piece_that_would_plough_and_nothing_else():
@@ -691,8 +691,8 @@ def test_interference_pairs_reach_bound_keeps_every_wanted_pair(seed, n_paths, s
     e = interference.eps(params.w, params.tau, params.alpha_deg, ps.h)
     own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
     paths = np.arange(len(ps))
-    full = order.interference_pairs(ps, paths, params, e, own)
-    got = order.interference_pairs(ps, paths, params, e, own, wanted=wanted)
+    full = split.interference_pairs(ps, paths, params, e, own)
+    got = split.interference_pairs(ps, paths, params, e, own, wanted=wanted)
     keep_f = np.abs(full[2]) > wanted
     keep_g = np.abs(got[2]) > wanted
     for a, b in zip(full, got):
@@ -731,17 +731,17 @@ def test_the_graph_from_the_splits_stash_is_the_graph_from_scratch(seed, n_paths
     ps, touched, fixed = _with_fixed(seed, n_paths, n_fixed, span)
     for min_len in (0.0, 1.2):
         stash: dict = {}
-        runs = order.split_all(ps, touched, params, 2 * band, fixed=fixed, min_len=min_len, graph_band=band,
+        runs = split.split_all(ps, touched, params, 2 * band, fixed=fixed, min_len=min_len, graph_band=band,
                                stash=stash)
-        assert runs == order.split_all(ps, touched, params, 2 * band, fixed=fixed, min_len=min_len)
+        assert runs == split.split_all(ps, touched, params, 2 * band, fixed=fixed, min_len=min_len)
         nT = len(runs)
-        allp, _ = order._pieces(ps, runs + order._whole(ps, fixed))
+        allp, _ = split._pieces(ps, runs + split._whole(ps, fixed))
         if "pieces" in stash:
             _same_pathset(stash["pieces"], allp)
-            got = order.constraint_edges(stash["pieces"], params, band, nT, pre=stash)
-            want = order.constraint_edges(allp, params, band, nT)
+            got = graph.constraint_edges(stash["pieces"], params, band, nT, pre=stash)
+            want = graph.constraint_edges(allp, params, band, nT)
             _same_edges(got, want)
-        _same_pathset(order._head(allp, nT), order._pieces(ps, runs)[0])
+        _same_pathset(split._head(allp, nT), split._pieces(ps, runs)[0])
 
 
 @settings(max_examples=60, deadline=None)
@@ -753,14 +753,14 @@ def test_the_graphs_own_pairs_give_what_self_plough_gives(seed, n_paths, n_fixed
     params, band = Params(), 0.01
     ps, touched, fixed = _with_fixed(seed, n_paths, n_fixed, span)
     stash: dict = {}
-    runs = order.split_all(ps, touched, params, 2 * band, fixed=fixed, graph_band=band, stash=stash)
+    runs = split.split_all(ps, touched, params, 2 * band, fixed=fixed, graph_band=band, stash=stash)
     nT = len(runs)
-    allp, _ = order._pieces(ps, runs + order._whole(ps, fixed))
-    want_f, want_b = order.self_plough(allp, np.arange(nT), params, band)
+    allp, _ = split._pieces(ps, runs + split._whole(ps, fixed))
+    want_f, want_b = split.self_plough(allp, np.arange(nT), params, band)
     for pre in ([stash] if "pieces" in stash else []) + [None]:
         own: dict = {}
-        got = order.constraint_edges(stash["pieces"] if pre else allp, params, band, nT, pre=pre, own_out=own)
-        plain = order.constraint_edges(allp, params, band, nT)
+        got = graph.constraint_edges(stash["pieces"] if pre else allp, params, band, nT, pre=pre, own_out=own)
+        plain = graph.constraint_edges(allp, params, band, nT)
         _same_edges(got, plain)
         f, b = own["self"]
         assert np.array_equal(f[:nT], want_f[:nT]) and np.array_equal(b[:nT], want_b[:nT])
@@ -774,21 +774,21 @@ def test_pairs_mapped_onto_cut_runs_land_on_the_run_holding_them(seed, n_paths, 
     the pieces' own (each end on the piece its vertex belongs to)."""
     params = Params()
     ps = random_pathset(seed, n_paths, span)
-    runs = order._whole(ps, np.arange(len(ps)))
-    cur, pmap = order._pieces(ps, runs)
+    runs = split._whole(ps, np.arange(len(ps)))
+    cur, pmap = split._pieces(ps, runs)
     e = interference.eps(params.w, params.tau, params.alpha_deg, ps.h)
     own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
-    pairs = order.interference_pairs(cur, np.arange(len(cur)), params, e, own)
+    pairs = split.interference_pairs(cur, np.arange(len(cur)), params, e, own)
     v, g = pairs[0], pairs[1]
-    sv, sg, dz, qpos, npos = order._map_pairs(pairs, pmap, order._RunIndex(runs))
+    sv, sg, dz, qpos, npos = split._map_pairs(pairs, pmap, split._RunIndex(runs))
     path_of_v = np.repeat(np.arange(len(cur)), np.diff(cur.off))
     assert np.array_equal(sv, path_of_v[np.floor(v).astype(np.int64)])
     assert np.array_equal(sg, path_of_v[g])
     assert np.array_equal(dz, pairs[2])
     rng = np.random.default_rng(seed)
     cuts = np.sort(rng.uniform(0, max(1e-9, len(cur.xyz) - 1), n_cuts))
-    cut = order.cut_runs(runs, pmap, cur.off, cuts)
-    sv, sg, _, qpos, npos = order._map_pairs(pairs, pmap, order._RunIndex(cut))
+    cut = split.cut_runs(runs, pmap, cur.off, cuts)
+    sv, sg, _, qpos, npos = split._map_pairs(pairs, pmap, split._RunIndex(cut))
     ra = np.array([r[1] for r in cut])
     rb = np.array([r[2] for r in cut])
     rp = np.array([r[0] for r in cut])
@@ -817,17 +817,17 @@ def test_the_graph_after_a_cutting_last_pass_uses_its_pairs_mapped():
     band = 0.01
     for rounds in (1, 2):
         stash: dict = {}
-        runs = order.split_all(ps, np.arange(1), params, 2 * band, rounds=rounds, graph_band=band, stash=stash)
+        runs = split.split_all(ps, np.arange(1), params, 2 * band, rounds=rounds, graph_band=band, stash=stash)
         if "mapped" not in stash:
             continue
-        pieces, _ = order._pieces(ps, runs)
+        pieces, _ = split._pieces(ps, runs)
         calls = []
-        inner = order.interference_pairs
-        order.interference_pairs = lambda *a, **k: calls.append(1) or inner(*a, **k)
+        inner = split.interference_pairs
+        split.interference_pairs = lambda *a, **k: calls.append(1) or inner(*a, **k)
         try:
-            src, dst, _, w = order.constraint_edges(pieces, params, band, len(runs), pre=stash)
+            src, dst, _, w = graph.constraint_edges(pieces, params, band, len(runs), pre=stash)
         finally:
-            order.interference_pairs = inner
+            split.interference_pairs = inner
         assert not calls
         assert len(src) and np.all(w > band)
         h = np.add.reduceat(pieces.xyz[:, 2], pieces.off[:-1]) / np.diff(pieces.off)
@@ -847,12 +847,12 @@ def test_later_split_passes_refine_the_first_from_its_pairs(seed, n_paths, span)
     ps = random_pathset(seed, n_paths, span)
     paths = np.arange(len(ps))
     calls = []
-    inner = order.interference_pairs
-    order.interference_pairs = lambda *a, **k: calls.append(1) or inner(*a, **k)
+    inner = split.interference_pairs
+    split.interference_pairs = lambda *a, **k: calls.append(1) or inner(*a, **k)
     try:
-        by_rounds = [order.split_all(ps, paths, params, 0.02, rounds=r) for r in (1, 2, 3)]
+        by_rounds = [split.split_all(ps, paths, params, 0.02, rounds=r) for r in (1, 2, 3)]
     finally:
-        order.interference_pairs = inner
+        split.interference_pairs = inner
     assert len(calls) == 3
     for fewer, more in zip(by_rounds, by_rounds[1:]):
         ends = {(p, round(b, 9)) for p, _, b in more}
@@ -875,10 +875,10 @@ def test_the_split_orients_as_orient_does_from_its_own_pairs(seed, n_paths, span
     paths = np.arange(len(ps))
     can = np.array([(mask >> k) & 1 for k in range(len(ps))], bool)
     band = 0.01
-    turned, n = order.orient(ps, paths[can], params, band, True)
-    want = order.split_all(turned, paths, params, 2 * band, graph_band=band)
+    turned, n = split.orient(ps, paths[can], params, band, True)
+    want = split.split_all(turned, paths, params, 2 * band, graph_band=band)
     stash: dict = {}
-    got = order.split_all(ps, paths, params, 2 * band, graph_band=band, stash=stash, orient_as=(can, band))
+    got = split.split_all(ps, paths, params, 2 * band, graph_band=band, stash=stash, orient_as=(can, band))
     assert stash.get("reversed", 0) == n
     _same_pathset(stash.get("ps", ps), turned)
     assert [r[0] for r in got] == [r[0] for r in want]
@@ -912,9 +912,9 @@ def test_mirrored_pairs_are_the_pairs_of_the_turned_paths(seed, n_paths, span, m
     flip = np.array([k for k in range(len(ps)) if (mask >> k) & 1], np.int64)
     e = interference.eps(params.w, params.tau, params.alpha_deg, ps.h)
     own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
-    pairs = order.interference_pairs(ps, np.arange(len(ps)), params, e, own, wanted=0.005)
-    fresh = order.interference_pairs(order._turned(ps, flip), np.arange(len(ps)), params, e, own, wanted=0.005)
-    got = order._mirrored(pairs, ps, flip)
+    pairs = split.interference_pairs(ps, np.arange(len(ps)), params, e, own, wanted=0.005)
+    fresh = split.interference_pairs(split._turned(ps, flip), np.arange(len(ps)), params, e, own, wanted=0.005)
+    got = split._mirrored(pairs, ps, flip)
 
     def rows(p):
         v, g, dz, d, t = p
@@ -988,7 +988,7 @@ def test_nearest_along_is_lexsorts_first_of_each_group(seed, n, n_keys, n_pos):
     d = rng.integers(0, 4, n) / 4.0
     o = np.lexsort((d, pos, key))
     first = np.concatenate([[True], (pos[o][1:] != pos[o][:-1]) | (key[o][1:] != key[o][:-1])])
-    assert order._nearest_along(pos, key, d).tolist() == o[first].tolist()
+    assert split._nearest_along(pos, key, d).tolist() == o[first].tolist()
 
 
 @settings(max_examples=80, deadline=None)
@@ -1001,11 +1001,11 @@ def test_fixed_paths_are_sampled_at_their_vertices_only(seed, n_paths, n_fixed, 
     n_cut = max(1, n_paths - n_fixed)
     e = interference.eps(params.w, params.tau, params.alpha_deg, ps.h)
     own = interference.eps(params.w, params.tau, params.alpha_deg, 0.0)
-    keys = order._fixed_keys(len(ps), n_cut)
-    got = order.interference_pairs(ps, np.arange(len(ps)), params, e, own, keys=keys, wanted=0.005)
+    keys = split._fixed_keys(len(ps), n_cut)
+    got = split.interference_pairs(ps, np.arange(len(ps)), params, e, own, keys=keys, wanted=0.005)
     # The same skips with the fixed key renamed: nothing is taken for fixed, every mid-point stays.
     renamed = tuple(np.where(k == -1, -10**9, k) for k in keys)
-    full = order.interference_pairs(ps, np.arange(len(ps)), params, e, own, keys=renamed, wanted=0.005)
+    full = split.interference_pairs(ps, np.arange(len(ps)), params, e, own, keys=renamed, wanted=0.005)
     path_of_v = antialias.path_of_vertex(ps.off)
     v = full[0]
     fixed_mid = (v != np.floor(v)) & (path_of_v[np.floor(v).astype(np.int64)] >= n_cut)
@@ -1015,7 +1015,7 @@ def test_fixed_paths_are_sampled_at_their_vertices_only(seed, n_paths, n_fixed, 
 
 
 def _spaced_numpy(cs, a, b, arc, min_len):
-    """order._spaced as it was, with numpy arithmetic per value (the reference): clusters of
+    """split._spaced as it was, with numpy arithmetic per value (the reference): clusters of
     cuts within min_len of their first, the middle one of each kept if both sides stay long."""
     def at(x):
         x = np.asarray(x, float)
@@ -1045,7 +1045,7 @@ def test_spaced_cuts_are_the_numpy_ones(seg, fracs, min_len):
     arc = np.concatenate([[0.0], np.cumsum(seg)])
     a, b = 0.0, float(len(arc) - 1)
     cs = np.unique(np.clip(np.asarray(fracs) * b, 1e-3, b - 1e-3)) if fracs else np.zeros(0)
-    assert np.array_equal(order._spaced(cs, a, b, arc, min_len), _spaced_numpy(cs, a, b, arc, min_len))
+    assert np.array_equal(split._spaced(cs, a, b, arc, min_len), _spaced_numpy(cs, a, b, arc, min_len))
 
 
 @settings(max_examples=60, deadline=None)
@@ -1064,8 +1064,8 @@ def test_break_cycles_takes_its_heights_lazily(g, seed):
     def lazy():
         calls.append(1)
         return height
-    got = order.break_cycles(n, src, dst, lazy, w)
-    want = order.break_cycles(n, src, dst, height, w)
+    got = graph.break_cycles(n, src, dst, lazy, w)
+    want = graph.break_cycles(n, src, dst, height, w)
     assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1]) and got[2] == want[2]
     assert len(calls) == (1 if want[2] else 0)
 
