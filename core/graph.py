@@ -1,10 +1,11 @@
-"""The height-constraint graph between a layer's pieces (Song et al., section 4.1).
+"""The height-constraint graph between a layer's pieces (Song et al., section 4).
 
 A -> B when A and B interfere and A is lower: print A first. A pair whose two sides disagree
-is decided by the larger height difference. Cycles (three mutually close pieces, or a pair
-decided against its deeper side) are broken by the lowest-first rule: when no piece is free,
-the one whose waiting costs least is released. Each release is counted. Pieces lower than an
-untouched neighbour go before the untouched paths (early), with everything they wait on.
+is decided by the larger height difference, and counted when the losing side would still
+plough. Cycles (three mutually close pieces) are broken when no piece is free: the one whose
+waiting costs least is released (the lowest on ties: the paper's lowest-first rule), and each
+release is counted. A piece that must print before an untouched neighbour more than after one
+goes before the untouched paths (early), with everything it waits on.
 """
 from __future__ import annotations
 

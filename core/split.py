@@ -1,5 +1,5 @@
 """Splitting a layer's touched paths where the order they print in would plough (Song et al.,
-section 4.1 and fig. 14).
+section 4 and fig. 14).
 
 Touched paths closer than eps = (tau + w)/2 + h cot(alpha) interfere. Every vertex and segment
 mid-point is paired with every path segment within eps (SegmentGrid); per pair, the sign of the
