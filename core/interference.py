@@ -121,7 +121,7 @@ def _samples(a: np.ndarray, b: np.ndarray, step: float) -> tuple[np.ndarray, np.
     """Mid-points of pieces <= step along moves a -> b: points, move of each, parameter t."""
     ln = xy_length(b[:, :2] - a[:, :2])
     n = np.maximum(1, np.ceil(ln / step).astype(np.int64))
-    row = (np.arange(len(a))).repeat(n)
+    row = np.arange(len(a)).repeat(n)
     t = (ranges(0, n) + 0.5) / n[row]
     return a[row] + (b - a)[row] * t[:, None], row, t
 

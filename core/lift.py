@@ -42,7 +42,7 @@ def layer_moves(program: Program, items: list, paths: PathSet) -> tuple:
     first[~is_src] = paths.off[pi] + 1
     stop[~is_src] = paths.off[pi + 1]
     cnt = np.maximum(stop - first, 0)
-    item = (np.arange(n_it)).repeat(cnt)
+    item = np.arange(n_it).repeat(cnt)
     u = ranges(first, cnt)
     src_row = is_src[item]
     us = u[src_row]

@@ -51,7 +51,6 @@ class Split:
     parent: np.ndarray      # (n,) path of the PathSet
     v0: np.ndarray
     v1: np.ndarray
-    pairs: tuple            # (sample position, neighbour segment start vertex, dz, distance)
 
 
 def _blocks(program: Program, a: int, b: int) -> list[tuple[int, int]]:
@@ -81,7 +80,7 @@ def _subset(ps: PathSet, sp: Split, order: list) -> PathSet:
     v0, v1 = np.asarray(sp.v0, np.int64)[jj], np.asarray(sp.v1, np.int64)[jj]
     size = v1 - v0 + 1
     off = np.concatenate([[0], size.cumsum()]).astype(np.int64)
-    k = (np.arange(len(order))).repeat(size)
+    k = np.arange(len(order)).repeat(size)
     i = np.arange(int(off[-1])) - off[:-1][k]
     r = rv[k]
     idx = np.where(r, v1[k] - i, v0[k] + i)
@@ -184,7 +183,7 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
             return np.add.reduceat(pieces.xyz[:, 2], pieces.off[:-1]) / np.maximum(cnt, 1)
         src_e, dst_e, released = break_cycles(len(pieces), src_e, dst_e, height, wts)
         early = _close_early(early, src_e, dst_e)
-        sp = Split(parent, pieces.off[:-1], pieces.off[1:] - 1, ())
+        sp = Split(parent, pieces.off[:-1], pieces.off[1:] - 1)
         stats["cycles_broken"] += conflicts + released + clash
         stats["edges"] += int(len(src_e))
         stats["subpaths"] += int(len(sp.v0))
@@ -244,7 +243,7 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         stats["seams_after"] += after
         stats["seams_greedy"] += after if res.greedy_order == res.order else seams_of(res.greedy_order)
         base = sum(len(x) for x in sub_ps_parts)
-        part = _subset(pieces, Split(np.arange(len(pieces)), sp.v0, sp.v1, ()), res.order)
+        part = _subset(pieces, Split(np.arange(len(pieces)), sp.v0, sp.v1), res.order)
         sub_ps_parts.append(part)
         n_early = len(g_early.order)
         # Early pieces go in just before the block's first extrusion (the source is at the
@@ -329,7 +328,7 @@ def _gap_costs_needed(ends: np.ndarray, can_rev: np.ndarray, early: np.ndarray, 
 def _concat(ps: PathSet, parts: list) -> PathSet:
     parts = [p for p in parts if len(p)]
     if not parts:
-        return _subset(ps, Split(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64), ()), [])
+        return _subset(ps, Split(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)), [])
     if len(parts) == 1:
         return parts[0]
     off = [np.zeros(1, np.int64)]

@@ -65,11 +65,11 @@ class Contour:
         is_last[start + size - 1] = True
         a = (~is_last).nonzero()[0]
         nseg = np.maximum(1, np.ceil(np.linalg.norm(pts_in[a + 1] - pts_in[a], axis=1) / (w / 2)).astype(np.int64))
-        seg = (np.arange(len(a))).repeat(nseg)
+        seg = np.arange(len(a)).repeat(nseg)
         t = ranges(0, nseg) / nseg[seg]
         p0 = pts_in[a][seg]
         dense = p0 + (pts_in[a + 1][seg] - p0) * t[:, None]
-        loop_of_seg = (np.arange(len(loops))).repeat(size - 1)[seg]
+        loop_of_seg = np.arange(len(loops)).repeat(size - 1)[seg]
         n_dense = np.bincount(loop_of_seg, minlength=len(loops)) + 1
         d_start = np.concatenate([[0], n_dense.cumsum()[:-1]])
         full = np.empty((int(n_dense.sum()), 2))
@@ -80,7 +80,7 @@ class Contour:
         full[last_at] = pts_in[start + size - 1]
         closed = np.linalg.norm(full[d_start] - full[last_at], axis=1) < w
         m = np.where(closed & (n_dense > 3), n_dense - 1, n_dense)
-        loop_of = (np.arange(len(loops))).repeat(m)
+        loop_of = np.arange(len(loops)).repeat(m)
         k = ranges(0, m)
         base = d_start[loop_of]
         mm = m[loop_of]
@@ -130,7 +130,7 @@ def _densify(loop: np.ndarray, step: float) -> np.ndarray:
         return loop
     a, b = loop[:-1], loop[1:]
     n = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / step).astype(np.int64))
-    seg = (np.arange(len(a))).repeat(n)
+    seg = np.arange(len(a)).repeat(n)
     t = ranges(0, n) / n[seg]
     return np.vstack([a[seg] + (b[seg] - a[seg]) * t[:, None], loop[-1:]])
 
@@ -144,7 +144,7 @@ def _model_sides(loops_open: list, loops: list) -> list[float]:
         size = np.array([len(l) for l in ls])
         nxt = np.arange(len(pts)) + 1
         nxt[size.cumsum() - 1] = size.cumsum() - size
-        return pts, pts[nxt], (np.arange(len(ls))).repeat(size)
+        return pts, pts[nxt], np.arange(len(ls)).repeat(size)
 
     pts, nxt, loop = rolled(loops_open)
     seg = nxt - pts
@@ -426,7 +426,7 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
         while i < n_av:
             k = av[i] // n2 + 1                  # the next gap cost's rank
             j = bisect_left(av, k * n2, i)
-            grp = [k % n2 for k in av[i:j]]
+            grp = [x % n2 for x in av[i:j]]
             b = base[grp[0]]
             if skip:
                 grp = [e for e in grp if e not in skip]

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 
-_DX = (np.arange(-1, 2)).repeat(3)
+_DX = np.arange(-1, 2).repeat(3)
 _DY = np.tile(np.arange(-1, 2), 3)
 
 
@@ -17,10 +17,10 @@ def stable_order(key: np.ndarray, n: int) -> np.ndarray:
     """np.argsort(key, kind="stable") for integers in [0, n): on 16-bit keys numpy sorts by
     radix, several times faster than its merge sort on int64 (two passes below 2**32)."""
     if n <= 1 << 16:
-        return (key.astype(np.uint16)).argsort(kind="stable")
+        return key.astype(np.uint16).argsort(kind="stable")
     if n <= 1 << 32:
-        o = ((key & 0xFFFF).astype(np.uint16)).argsort(kind="stable")
-        return o[((key[o] >> 16).astype(np.uint16)).argsort(kind="stable")]
+        o = (key & 0xFFFF).astype(np.uint16).argsort(kind="stable")
+        return o[(key[o] >> 16).astype(np.uint16).argsort(kind="stable")]
     return key.argsort(kind="stable")
 
 
@@ -90,7 +90,7 @@ class PointGrid:
         total = int(cnt.sum())
         if total == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        qi = (np.tile(np.arange(len(q)), 9)[ok]).repeat(cnt)
+        qi = np.tile(np.arange(len(q)), 9)[ok].repeat(cnt)
         pi = self.order[ranges(lo, cnt)]
         return qi, pi
 
@@ -153,7 +153,7 @@ def sample_segments(a: np.ndarray, b: np.ndarray, step: float) -> tuple[np.ndarr
     length = np.sqrt(dx * dx + dy * dy)         # np.linalg.norm's, to the bit
     n = np.maximum(1, np.ceil(length / step).astype(np.int64))
     m = n + 1
-    seg = (np.arange(len(a))).repeat(m)
+    seg = np.arange(len(a)).repeat(m)
     t = ranges(0, m) / n.repeat(m)
     # Per coordinate: gathers of (n, 2) rows cost several times more.
     pts = np.empty((len(seg), 2))
@@ -204,7 +204,7 @@ class SegmentGrid:
         # (np.minimum/np.maximum: np.clip's own overhead is most of its cost on these sizes.)
         i0, i1 = np.minimum(np.maximum(i0, 0), nx - 1), np.minimum(np.maximum(i1, 0), nx - 1)
         ncol = i1 - i0 + 1
-        s = (np.arange(S)).repeat(ncol)
+        s = np.arange(S).repeat(ncol)
         col = ranges(i0, ncol)             # i0[s] + (0 .. ncol[s] - 1)
         # The part of segment s whose X is within r of the column's strip.
         x0 = lo[0] + col * c - r
@@ -271,7 +271,7 @@ class SegmentGrid:
             # registry: one search finds where each query's own cell passes its bound.
             S = len(self.a)
             b = np.minimum(np.maximum(np.asarray(below, np.int64)[qidx], 0), S)
-            cnt = (self._keys()).searchsorted(key * S + b) - lo
+            cnt = self._keys().searchsorted(key * S + b) - lo
         qi = qidx.repeat(cnt)
         si = self.seg[ranges(lo, cnt)]
         return qi, si

@@ -628,7 +628,7 @@ def _pieces(ps: PathSet, runs: list) -> tuple[PathSet, np.ndarray]:
     inner0 = np.floor(a) + 1
     size = np.maximum(0, np.ceil(b) - inner0).astype(np.int64) + 2
     off = np.concatenate([[0], size.cumsum()]).astype(np.int64)
-    run_of = (np.arange(len(runs))).repeat(size)
+    run_of = np.arange(len(runs)).repeat(size)
     pos = inner0[run_of] + (np.arange(int(off[-1])) - off[:-1][run_of] - 1)
     pos[off[:-1]] = a
     pos[off[1:] - 1] = b

@@ -19,10 +19,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import SublayerError
-from .spatial import ranges
 from .arcs import arc_polyline
+from .errors import SublayerError
 from .gcode import ARC, Program
+from .spatial import ranges
 
 _PIECE = 1.0          # mm, longest piece a move is cut into before rasterising
 _CHUNK = 4_000_000    # candidate cells processed at once (~200 MB of temporaries)

@@ -641,7 +641,7 @@ def test_a_subset_keeps_each_segments_extrusion_and_feed_either_way_round(picks)
     ps = antialias.PathSet(1.0, 0.2, np.zeros(1, np.int64), np.ones(1, np.int64), np.array([0, n]), xyz,
                            np.zeros(n), e, f, np.ones(1, bool), ["infill"], {})
     v0 = np.array([3 * k for k in range(8)])
-    sp = order.Split(np.zeros(8, np.int64), v0, v0 + 2, ())
+    sp = order.Split(np.zeros(8, np.int64), v0, v0 + 2)
     chosen = [(int(a + 3 * (k % 3)) % 8, rev) for k, (a, _, rev) in enumerate(picks)]
     out = order._subset(ps, sp, chosen)
     assert out.off.tolist() == [3 * k for k in range(len(chosen) + 1)]
