@@ -120,6 +120,12 @@ def code_part(line: str) -> str:
     return code.upper()
 
 
+def names_xy(line: str) -> bool:
+    """The command names both X and Y: it moves to an XY of its own, wherever the head was."""
+    code = code_part(line)
+    return "X" in code and "Y" in code
+
+
 def _role_key(label: str) -> str:
     return label.strip().lower()
 

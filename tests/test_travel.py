@@ -215,33 +215,33 @@ def test_the_travel_to_a_raised_start_rises_on_its_way_unless_a_bead_is_in_the_w
 
 
 def test_an_idle_unretract_and_retract_pair_goes():
-    from sublayer.core.emit import _drop_idle_unretracts
+    from sublayer.core.tidy import drop_idle_unretracts
     lines = ["G1 X1 Y1 E0.5", "G1 E-.8 F2100", "G1 X5 Y5 F9000", "G1 E.8 F2100", "G1 F1200", ";TYPE:x",
              "G1 E-0.8 F2100", "G1 X9 Y9 F9000", "G1 E0.8 F2100", "G1 X10 Y9 E0.1"]
-    got = _drop_idle_unretracts(lines)
+    got = drop_idle_unretracts(lines)
     assert got == ["G1 X1 Y1 E0.5", "G1 E-.8 F2100", "G1 X5 Y5 F9000", "G1 F1200", ";TYPE:x", "G1 F2100",
                    "G1 X9 Y9 F9000", "G1 E0.8 F2100", "G1 X10 Y9 E0.1"]
     # a move in between, or a different length, keeps both
     for between in (["G1 X6 Y6 F9000"], ["G1 Z2"]):
         keep = lines[:4] + between + lines[6:]
-        assert _drop_idle_unretracts(keep) == keep
+        assert drop_idle_unretracts(keep) == keep
     odd = lines[:6] + ["G1 E-0.7 F2100"] + lines[7:]
-    assert _drop_idle_unretracts(odd) == odd
-    assert _drop_idle_unretracts(["G11", "M73 P5", "G10", "G1 X1 Y1"]) == ["M73 P5", "G1 X1 Y1"]
+    assert drop_idle_unretracts(odd) == odd
+    assert drop_idle_unretracts(["G11", "M73 P5", "G10", "G1 X1 Y1"]) == ["M73 P5", "G1 X1 Y1"]
 
 
 def test_a_retraction_rides_on_the_writers_z_move():
-    from sublayer.core.emit import _overlap_z_and_e
+    from sublayer.core.tidy import overlap_z_and_e
     lines = ["G1 E-.8 F2100", "G1 Z1.7", "G1 X5 Y5 F9000", "G1 Z1.2", "G1 E.8 F2100", "G1 X6 Y5 E.1"]
-    assert _overlap_z_and_e(lines, [1, 3]) == ["G1 Z1.7 E-.8 F2100", "G1 X5 Y5 F9000", "G1 Z1.2 E.8 F2100",
+    assert overlap_z_and_e(lines, [1, 3]) == ["G1 Z1.7 E-.8 F2100", "G1 X5 Y5 F9000", "G1 Z1.2 E.8 F2100",
                                                "G1 X6 Y5 E.1"]
     # the slicer's own lines, a Z move with its own feed, or a comment: left as they are
-    assert _overlap_z_and_e(lines, []) == lines
+    assert overlap_z_and_e(lines, []) == lines
     for other in (["G1 E-.8 F2100", "G1 Z1.7 F600"], ["G1 E-.8 F2100 ; retract", "G1 Z1.7"]):
-        assert _overlap_z_and_e(other, [0, 1]) == other
+        assert overlap_z_and_e(other, [0, 1]) == other
     # replayed, the pair ends where the two moves did
     a = parse("\n".join(["M83"] + lines), start=State(x=0.0, y=0.0, z=1.2, e=0.0, rel_e=True))
-    b = parse("\n".join(["M83"] + _overlap_z_and_e(lines, [1, 3])), start=State(x=0.0, y=0.0, z=1.2, e=0.0, rel_e=True))
+    b = parse("\n".join(["M83"] + overlap_z_and_e(lines, [1, 3])), start=State(x=0.0, y=0.0, z=1.2, e=0.0, rel_e=True))
     assert np.allclose(a.xyz[-1], b.xyz[-1]) and abs(a.de.sum() - b.de.sum()) < 1e-9
 
 
