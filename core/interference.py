@@ -21,6 +21,7 @@ vertices move by at most h/2, so a bead of the layer below is never above this l
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -156,201 +157,258 @@ def check_moves(p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarra
     instead: it is no higher, so it never exceeds floor either. The counts are then those of
     the pairs left.
     """
-    step = w / 2.0
     res = {"ext_samples": 0, "travel_samples": 0, "ploughs": 0, "drags": 0, "plough_max": 0.0,
            "drag_max": 0.0}
-    ei = ext.nonzero()[0]
-    if len(ei) == 0:
+    if not ext.any():
         return res
-    path = trav.cumsum()[ei]                # strands: extrusions not broken by a travel
-    seg_len = xy_length(p1[ei, :2] - p0[ei, :2])
-    s0 = np.concatenate([[0.0], seg_len.cumsum()[:-1]])
-    btop = np.maximum(p0[ei, 2], p1[ei, 2])
-    joined = np.concatenate([path[1:] == path[:-1], [False]])
-    idx = np.arange(len(ei))
-    next_seg = np.where(joined, idx + 1, -1)
-    prev_seg = np.where(np.concatenate([[False], joined[:-1]]), idx - 1, -1)
-    own_window = eps(w, tau, alpha_deg, 0.0)
-    cot = 1.0 / math.tan(math.radians(alpha_deg))
+    beads = _Strands(p0, p1, ext, trav, w, tau, alpha_deg)
+    ei = beads.ei
     qe = ei if query is None else ei[np.asarray(query, bool)[ei]]
     bead_hi = use = None
     if rise is not None and fixed is not None:
-        # A fixed bead whose strand neighbours are fixed too: leaving its pairs out changes the
-        # local-nearest verdict only of its neighbours' pairs at the shared end (fixed beads, no
-        # higher there), never of a pair on a bead that can move.
-        fx = np.asarray(fixed, bool)[ei]
+        bead_hi, use = beads.settle_bounds(qe, fixed, cap, floor)
+    # With the reach fixed, one grid over every bead serves all the chunks.
+    whole = None if rise is None else SegmentGrid(p0[ei, :2], p1[ei, :2], beads.reach(rise), use=use)
+    passes = (("ext", qe), ("travel", trav.nonzero()[0])) if drags else (("ext", qe),)
+    for name, rows in passes:
+        if len(rows) == 0:
+            continue
+        s = beads.samples(rows, own=name == "ext")
+        res[f"{name}_samples"] = int(len(s.q))
+        level = bead_hi if name == "ext" else None
+        if batch and whole is not None and len(ei) <= lookback and beads.btop.min() > s.q[:, 2].max() + tol:
+            # Every bead is above every tip less tol (the lift's settle): all the samples at once.
+            pairs = [beads.settle_pairs(s, whole, rise, level, floor)]
+        else:
+            pairs = beads.chunk_pairs(s, whole, rise, level, floor, tol, chunk, lookback)
+        key = "ploughs" if name == "ext" else "drags"
+        for c0, c1, qi, si, d, ts in pairs:
+            beads.score(res, key, s, c0, c1, qi, si, d, ts, tol, linear, detail)
+    return res
+
+
+@dataclass
+class _Samples:
+    """Tips every step along some moves, as the checker replays them."""
+
+    rows: np.ndarray                # the moves (rows of p0/p1)
+    q: np.ndarray                   # (n, 3) the tips
+    row_of: np.ndarray              # each tip's move, as an index into rows
+    tq: np.ndarray                  # where on its move each tip is (0 .. 1)
+    q_low: np.ndarray               # the lowest point of each tip's move
+    line_of: np.ndarray             # rows[row_of]
+    qseg_of: np.ndarray | None      # extrusion tips: the tip's own segment, as a bead
+    arc_of: np.ndarray | None       # and how far along its strand the tip is (mm)
+
+
+class _Strands:
+    """The extrusion moves as beads along strands (runs not broken by a travel), numbered in
+    print order, with what a replay asks of them: samples, candidate pairs and their scores."""
+
+    def __init__(self, p0: np.ndarray, p1: np.ndarray, ext: np.ndarray, trav: np.ndarray, w: float,
+                 tau: float, alpha_deg: float) -> None:
+        self.p0, self.p1, self.w, self.tau, self.alpha_deg = p0, p1, w, tau, alpha_deg
+        self.step = w / 2.0
+        self.ei = ei = ext.nonzero()[0]
+        self.path = trav.cumsum()[ei]             # the strand of each bead
+        self.seg_len = xy_length(p1[ei, :2] - p0[ei, :2])
+        self.s0 = np.concatenate([[0.0], self.seg_len.cumsum()[:-1]])
+        self.btop = np.maximum(p0[ei, 2], p1[ei, 2])
+        joined = np.concatenate([self.path[1:] == self.path[:-1], [False]])
+        idx = np.arange(len(ei))
+        self.next_seg = np.where(joined, idx + 1, -1)
+        self.prev_seg = np.where(np.concatenate([[False], joined[:-1]]), idx - 1, -1)
+        self.own_window = eps(w, tau, alpha_deg, 0.0)
+        self.cot = 1.0 / math.tan(math.radians(alpha_deg))
+
+    def reach(self, rise: float) -> float:
+        """How far a tip can be from a bead rising `rise` over it and still touch it.
+
+        A pair at a bead's end is measured from the end to its foot on the query's move, which
+        lies within half a sample step of the sample that names it: samples are paired that
+        much farther than the nozzle's reach, or such a pair is found or not by where the
+        samples fall (and, chunk by chunk, by each chunk's reach)."""
+        return (self.tau + self.w) / 2.0 + rise * self.cot + self.step / 2.0 + 1e-6
+
+    def settle_bounds(self, qe: np.ndarray, fixed: np.ndarray, cap: float, floor: float) -> tuple:
+        """(highest top per bead, mask of the beads worth a grid) for the lift's pairing.
+
+        A fixed bead whose strand neighbours are fixed too: leaving its pairs out changes the
+        local-nearest verdict only of its neighbours' pairs at the shared end (fixed beads, no
+        higher there), never of a pair on a bead that can move."""
+        p0, p1, prev_seg, next_seg = self.p0, self.p1, self.prev_seg, self.next_seg
+        fx = np.asarray(fixed, bool)[self.ei]
         pure = fx & ((prev_seg < 0) | fx[np.maximum(prev_seg, 0)]) & ((next_seg < 0) | fx[np.maximum(next_seg, 0)])
-        bead_hi = np.where(pure, btop, np.maximum(btop, cap))
+        bead_hi = np.where(pure, self.btop, np.maximum(self.btop, cap))
+        use = None
         if len(qe):
             # Such a bead no higher than that over the lowest tip has no pair with any sample:
             # it need not be in the grid at all.
             use = bead_hi - np.minimum(p0[qe, 2], p1[qe, 2]).min() > floor - 1e-9
-    # With the reach fixed, one grid over every bead serves all the chunks.
-    # A pair at a bead's end is measured from the end to its foot on the query's move, which
-    # lies within half a sample step of the sample that names it: samples are paired that much
-    # farther than the nozzle's reach, or such a pair is found or not by where the samples fall
-    # (and, chunk by chunk, by each chunk's reach).
-    slack = step / 2.0
-    whole = None if rise is None else SegmentGrid(p0[ei, :2], p1[ei, :2], (tau + w) / 2.0 + rise * cot + slack + 1e-6,
-                                                  use=use)
-    passes = (("ext", qe), ("travel", trav.nonzero()[0])) if drags else (("ext", qe),)
-    for name, rows in passes:
-        key = "ploughs" if name == "ext" else "drags"
-        if len(rows) == 0:
-            continue
-        q, row_of, tq = _samples(p0[rows], p1[rows], step)
-        level_on = bead_hi is not None and name == "ext"
+        return bead_hi, use
+
+    def samples(self, rows: np.ndarray, own: bool) -> _Samples:
+        """The tips along moves `rows`; own: extrusions, whose own strand is not an earlier bead."""
+        p0, p1 = self.p0, self.p1
+        q, row_of, tq = _samples(p0[rows], p1[rows], self.step)
         # The lowest tip each sample's move reaches: a bead end is measured at its foot on the
         # move, which can lie below the sample itself on a sloped move.
         q_low = np.minimum(p0[rows, 2], p1[rows, 2])[row_of]
-        res[f"{name}_samples"] = int(len(q))
         line_of = rows[row_of]
-        if name == "ext":
+        qseg_of = arc_of = None
+        if own:
             # Each sample's own segment as a bead, and where along its strand the sample is:
             # once per sample, not once per pair.
-            qseg_of = ei.searchsorted(line_of)
-            arc_of = s0[qseg_of] + seg_len[qseg_of] * tq
-        def _batches():
-            """(c0, c1, query, bead, distance, t) of the pairs of queries q[c0:c1]: chunk by
-            chunk, each against the earlier beads its tips could be under; or, with one grid
-            and every bead above every tip less tol (the lift's settle), all the samples at
-            once with each pair held to its chunk's beads: the same pairs, not a pass a chunk."""
-            n = len(q)
-            if batch and whole is not None and len(ei) <= lookback and btop.min() > q[:, 2].max() + tol:
-                # A pair counts only on a bead printed before its sample, and local_nearest looks
-                # at the next bead along: the first bead at or after the sample (its own segment)
-                # is the last one wanted, as in every chunk (no later pair decides a verdict).
-                own = qseg_of if name == "ext" else ei.searchsorted(line_of)
-                below = own + 1
-                if name == "ext":
-                    # The sample's own strand less than own_window behind it (most of its pairs)
-                    # is not looked at: the one-bead test below drops every pair there, and a
-                    # pair one of those hides in local_nearest is at their shared vertex, within
-                    # the window too.
-                    back = s0.searchsorted(arc_of - own_window + 1e-6, "right")
-                    below = np.minimum(below, np.maximum(back, path.searchsorted(path[own])))
-                qi, si, d, ts = whole.closest(q[:, :2], (tau + w) / 2.0 + rise * cot + slack + 1e-6,
-                                              level=(q_low, None, bead_hi, floor - 1e-9) if level_on else None,
-                                              below=below)
-                yield 0, n, qi, si, d, ts
-                return
-            slo = np.minimum(p0[ei, :2], p1[ei, :2])
-            shi = np.maximum(p0[ei, :2], p1[ei, :2])
-            for c_start in range(0, n, chunk):
-                c0, c1 = c_start, min(len(q), c_start + chunk)
-                hi = int(ei.searchsorted(line_of[c1 - 1]))
-                lo = max(0, int(ei.searchsorted(line_of[c0])) - lookback)
-                while True:
-                    # Queries printed before every candidate bead cannot plough one: drop them
-                    # (a chunk across a layer change), and the beads their low tips let in.
-                    zmin = q_low[c0:c1].min()
-                    # (Less a hair: a depth a rounding over tol must find its bead here.)
-                    cand = lo + (btop[lo:hi] > zmin + tol - 1e-9).nonzero()[0]
-                    if len(cand) == 0:
-                        break
-                    skip = int(line_of[c0:c1].searchsorted(ei[cand[0]], "right"))
-                    if skip == 0:
-                        break
-                    c0 += skip
-                    if c0 >= c1:
-                        cand = cand[:0]
-                        break
-                if len(cand) == 0:
-                    continue
-                # A candidate's neighbours along its strand, however low, let local_nearest see
-                # where the strand's nearest point really is (else the count depends on chunking).
-                nb = np.concatenate([prev_seg[cand], next_seg[cand]])
-                # (The last sample's own segment too: next to its sample's nearest point on the
-                # strand, an earlier bead's clamped end is that segment's, not a neighbour's.)
-                nb = nb[(nb >= 0) & (nb <= hi) & (nb < len(ei))]
-                cand = np.union1d(cand, nb)
-                cq = q[c0:c1]
-                up = min(float(btop[cand].max() - zmin), 2.0) if rise is None else rise
-                reach = (tau + w) / 2.0 + up * cot + slack + 1e-6
-                # Beads whose box is beyond reach of the chunk's box have no pairs: leave them out
-                # before the grid is built (the lookback holds thousands of rows).
-                qlo = cq[:, :2].min(axis=0) - reach
-                qhi = cq[:, :2].max(axis=0) + reach
-                cand = cand[(slo[cand] <= qhi).all(axis=1) & (shi[cand] >= qlo).all(axis=1)]
-                if len(cand) == 0:
-                    continue
-                if whole is not None:
-                    mask = np.zeros(len(ei), bool)
-                    mask[cand] = True
-                    qi, si, d, ts = whole.closest(cq[:, :2], reach, segs=mask,
-                                                  level=(q_low[c0:c1], None, bead_hi, floor - 1e-9) if level_on
-                                                  else None)
-                else:
-                    qi, ci, d, ts = closest_pairs(cq[:, :2], p0[ei[cand], :2], p1[ei[cand], :2], reach, step)
-                    si = cand[ci]
-                yield c0, c1, qi, si, d, ts
+            qseg_of = self.ei.searchsorted(line_of)
+            arc_of = self.s0[qseg_of] + self.seg_len[qseg_of] * tq
+        return _Samples(rows, q, row_of, tq, q_low, line_of, qseg_of, arc_of)
 
-        for c0, c1, qi, si, d, ts in _batches():
+    def settle_pairs(self, s: _Samples, whole: SegmentGrid, rise: float, level: np.ndarray | None,
+                     floor: float) -> tuple:
+        """(0, n, query, bead, distance, t): the pairs of all the samples at once, each held to
+        the beads its chunk would see: the same pairs as chunk_pairs, not a pass a chunk."""
+        # A pair counts only on a bead printed before its sample, and local_nearest looks at the
+        # next bead along: the first bead at or after the sample (its own segment) is the last
+        # one wanted, as in every chunk (no later pair decides a verdict).
+        own = s.qseg_of if s.qseg_of is not None else self.ei.searchsorted(s.line_of)
+        below = own + 1
+        if s.qseg_of is not None:
+            # The sample's own strand less than own_window behind it (most of its pairs) is not
+            # looked at: the one-bead test in score drops every pair there, and a pair one of
+            # those hides in local_nearest is at their shared vertex, within the window too.
+            back = self.s0.searchsorted(s.arc_of - self.own_window + 1e-6, "right")
+            below = np.minimum(below, np.maximum(back, self.path.searchsorted(self.path[own])))
+        qi, si, d, ts = whole.closest(s.q[:, :2], self.reach(rise),
+                                      level=(s.q_low, None, level, floor - 1e-9) if level is not None else None,
+                                      below=below)
+        return 0, len(s.q), qi, si, d, ts
+
+    def chunk_pairs(self, s: _Samples, whole: SegmentGrid | None, rise: float | None, level: np.ndarray | None,
+                    floor: float, tol: float, chunk: int, lookback: int):
+        """(c0, c1, query, bead, distance, t) of the pairs of samples [c0, c1), chunk by chunk,
+        each against the earlier beads its tips could be under."""
+        p0, p1, ei, btop = self.p0, self.p1, self.ei, self.btop
+        q, q_low, line_of = s.q, s.q_low, s.line_of
+        slo = np.minimum(p0[ei, :2], p1[ei, :2])
+        shi = np.maximum(p0[ei, :2], p1[ei, :2])
+        for c_start in range(0, len(q), chunk):
+            c0, c1 = c_start, min(len(q), c_start + chunk)
+            hi = int(ei.searchsorted(line_of[c1 - 1]))
+            lo = max(0, int(ei.searchsorted(line_of[c0])) - lookback)
+            while True:
+                # Queries printed before every candidate bead cannot plough one: drop them (a
+                # chunk across a layer change), and the beads their low tips let in.
+                zmin = q_low[c0:c1].min()
+                # (Less a hair: a depth a rounding over tol must find its bead here.)
+                cand = lo + (btop[lo:hi] > zmin + tol - 1e-9).nonzero()[0]
+                if len(cand) == 0:
+                    break
+                skip = int(line_of[c0:c1].searchsorted(ei[cand[0]], "right"))
+                if skip == 0:
+                    break
+                c0 += skip
+                if c0 >= c1:
+                    cand = cand[:0]
+                    break
+            if len(cand) == 0:
+                continue
+            # A candidate's neighbours along its strand, however low, let local_nearest see
+            # where the strand's nearest point really is (else the count depends on chunking).
+            nb = np.concatenate([self.prev_seg[cand], self.next_seg[cand]])
+            # (The last sample's own segment too: next to its sample's nearest point on the
+            # strand, an earlier bead's clamped end is that segment's, not a neighbour's.)
+            nb = nb[(nb >= 0) & (nb <= hi) & (nb < len(ei))]
+            cand = np.union1d(cand, nb)
             cq = q[c0:c1]
-            cl = line_of[c0:c1]
-            keep = ei[si] < cl[qi]
-            # Pairs come sorted by (query, bead) from the grid (the candidates are sorted), and
-            # a strand's beads are numbered along it.
-            keep &= local_nearest(qi, si, d, ts, prev_seg, next_seg, in_order=True)
-            if name == "ext":
-                # The strand being laid and what it just laid are one bead, not an earlier one.
-                qseg = qseg_of[c0 + qi]
-                arc_q = arc_of[c0 + qi]
-                arc_b = s0[si] + seg_len[si] * ts
-                keep &= ~((path[si] == path[qseg]) & (arc_q - arc_b < own_window))
-            keep = keep.nonzero()[0]
-            qi, si, d, ts = qi[keep], si[keep], d[keep], ts[keep]
-            zb = p0[ei[si], 2] + (p1[ei[si], 2] - p0[ei[si], 2]) * ts
-            zt = cq[qi, 2].copy()
-            uq = tq[c0 + qi].copy()             # where on the query's move its tip is
-            # A bead's end seen obliquely: measure where the end is nearest to this move (the
-            # move's own slope is not a plough), at the one sample nearest that foot.
-            end = ((ts <= 1e-9) & (prev_seg[si] < 0)) | ((ts >= 1 - 1e-9) & (next_seg[si] < 0))
-            if end.any():
-                qe = end.nonzero()[0]
-                r = rows[row_of[c0 + qi[qe]]]
-                a, b = p0[r], p1[r]
-                qpt = np.where((ts[qe] <= 1e-9)[:, None], p0[ei[si[qe]], :2], p1[ei[si[qe]], :2])
-                ab = b[:, :2] - a[:, :2]
-                l2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-18)
-                u = np.minimum(np.maximum(np.einsum("ij,ij->i", qpt - a[:, :2], ab) / l2, 0.0), 1.0)
-                n_on = np.maximum(1, np.ceil(np.sqrt(l2) / step))
-                mine = np.abs(u - tq[c0 + qi[qe]]) <= 0.5 / n_on + 1e-9
-                if name == "ext":
-                    # The foot must be this strand's nearest point, not a clamped joint.
-                    qr = ei.searchsorted(r)          # the query's own segment, as a bead
-                    mine &= ~((u >= 1 - 1e-9) & (next_seg[qr] >= 0)) & ~((u <= 1e-9) & (prev_seg[qr] >= 0))
-                d[qe] = xy_length(a[:, :2] + ab * u[:, None] - qpt)
-                zt[qe] = a[:, 2] + (b[:, 2] - a[:, 2]) * u
-                uq[qe] = u
-                drop = np.zeros(len(qi), bool)
-                drop[qe[~mine]] = True
-                kept = (~drop).nonzero()[0]
-                qi, si, d, zb, zt = qi[kept], si[kept], d[kept], zb[kept], zt[kept]
-                ts, uq = ts[kept], uq[kept]
-            depth = zb - (zt + surface_height(d, w, tau, alpha_deg))
-            if linear is not None and name == "ext":
-                # Every pair as it depends on heights: depth = zb(ts) - zt(uq) - surface(d),
-                # both linear in the two ends' Z (for a lift that iterates without replaying).
-                linear.append((rows[row_of[c0 + qi]], ei[si], ts, uq, d, c0 + qi))
-            if detail:
-                badp = depth > tol
-                res.setdefault(f"{key}_pairs", []).extend(zip(rows[row_of[c0 + qi[badp]]].tolist(),
-                                                       ei[si[badp]].tolist(), depth[badp].tolist()))
-                # Where on its move each violating sample is (0: the move's start, 1: its end).
-                res.setdefault(f"{key}_t", []).extend(tq[c0 + qi[badp]].tolist())
-            worst = np.full(len(cq), -np.inf)
-            if len(qi):
-                # The pairs come sorted by query: the deepest of each run.
-                head = np.concatenate([[0], (qi[1:] != qi[:-1]).nonzero()[0] + 1])
-                worst[qi[head]] = np.maximum.reduceat(depth, head)
-            res[key] += int((worst > tol).sum())
-            # The deepest among the beads rising more than tol over the move's lowest tip: every
-            # chunking compares those (which lower pairs a chunk looks at depends on its beads).
-            elig = (btop[si] > q_low[c0 + qi] + tol - 1e-9).nonzero()[0]
-            if len(elig):
-                res[f"{key[:-1]}_max"] = max(res[f"{key[:-1]}_max"], float(depth[elig].max()))
-    return res
+            reach = self.reach(min(float(btop[cand].max() - zmin), 2.0) if rise is None else rise)
+            # Beads whose box is beyond reach of the chunk's box have no pairs: leave them out
+            # before the grid is built (the lookback holds thousands of rows).
+            qlo = cq[:, :2].min(axis=0) - reach
+            qhi = cq[:, :2].max(axis=0) + reach
+            cand = cand[(slo[cand] <= qhi).all(axis=1) & (shi[cand] >= qlo).all(axis=1)]
+            if len(cand) == 0:
+                continue
+            if whole is not None:
+                mask = np.zeros(len(ei), bool)
+                mask[cand] = True
+                qi, si, d, ts = whole.closest(cq[:, :2], reach, segs=mask,
+                                              level=(q_low[c0:c1], None, level, floor - 1e-9) if level is not None
+                                              else None)
+            else:
+                qi, ci, d, ts = closest_pairs(cq[:, :2], p0[ei[cand], :2], p1[ei[cand], :2], reach, self.step)
+                si = cand[ci]
+            yield c0, c1, qi, si, d, ts
+
+    def score(self, res: dict, key: str, s: _Samples, c0: int, c1: int, qi: np.ndarray, si: np.ndarray,
+              d: np.ndarray, ts: np.ndarray, tol: float, linear: list | None, detail: bool) -> None:
+        """Add to res the verdicts of the candidate pairs of samples [c0, c1)."""
+        p0, p1, ei, prev_seg, next_seg = self.p0, self.p1, self.ei, self.prev_seg, self.next_seg
+        w, tau, alpha_deg, step = self.w, self.tau, self.alpha_deg, self.step
+        rows, row_of, tq = s.rows, s.row_of, s.tq
+        cq = s.q[c0:c1]
+        cl = s.line_of[c0:c1]
+        keep = ei[si] < cl[qi]
+        # Pairs come sorted by (query, bead) from the grid (the candidates are sorted), and a
+        # strand's beads are numbered along it.
+        keep &= local_nearest(qi, si, d, ts, prev_seg, next_seg, in_order=True)
+        if s.qseg_of is not None:
+            # The strand being laid and what it just laid are one bead, not an earlier one.
+            qseg = s.qseg_of[c0 + qi]
+            arc_q = s.arc_of[c0 + qi]
+            arc_b = self.s0[si] + self.seg_len[si] * ts
+            keep &= ~((self.path[si] == self.path[qseg]) & (arc_q - arc_b < self.own_window))
+        keep = keep.nonzero()[0]
+        qi, si, d, ts = qi[keep], si[keep], d[keep], ts[keep]
+        zb = p0[ei[si], 2] + (p1[ei[si], 2] - p0[ei[si], 2]) * ts
+        zt = cq[qi, 2].copy()
+        uq = tq[c0 + qi].copy()             # where on the query's move its tip is
+        # A bead's end seen obliquely: measure where the end is nearest to this move (the move's
+        # own slope is not a plough), at the one sample nearest that foot.
+        end = ((ts <= 1e-9) & (prev_seg[si] < 0)) | ((ts >= 1 - 1e-9) & (next_seg[si] < 0))
+        if end.any():
+            qe = end.nonzero()[0]
+            r = rows[row_of[c0 + qi[qe]]]
+            a, b = p0[r], p1[r]
+            qpt = np.where((ts[qe] <= 1e-9)[:, None], p0[ei[si[qe]], :2], p1[ei[si[qe]], :2])
+            ab = b[:, :2] - a[:, :2]
+            l2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-18)
+            u = np.minimum(np.maximum(np.einsum("ij,ij->i", qpt - a[:, :2], ab) / l2, 0.0), 1.0)
+            n_on = np.maximum(1, np.ceil(np.sqrt(l2) / step))
+            mine = np.abs(u - tq[c0 + qi[qe]]) <= 0.5 / n_on + 1e-9
+            if s.qseg_of is not None:
+                # The foot must be this strand's nearest point, not a clamped joint.
+                qr = ei.searchsorted(r)          # the query's own segment, as a bead
+                mine &= ~((u >= 1 - 1e-9) & (next_seg[qr] >= 0)) & ~((u <= 1e-9) & (prev_seg[qr] >= 0))
+            d[qe] = xy_length(a[:, :2] + ab * u[:, None] - qpt)
+            zt[qe] = a[:, 2] + (b[:, 2] - a[:, 2]) * u
+            uq[qe] = u
+            drop = np.zeros(len(qi), bool)
+            drop[qe[~mine]] = True
+            kept = (~drop).nonzero()[0]
+            qi, si, d, zb, zt = qi[kept], si[kept], d[kept], zb[kept], zt[kept]
+            ts, uq = ts[kept], uq[kept]
+        depth = zb - (zt + surface_height(d, w, tau, alpha_deg))
+        if linear is not None and s.qseg_of is not None:
+            # Every pair as it depends on heights: depth = zb(ts) - zt(uq) - surface(d), both
+            # linear in the two ends' Z (for a lift that iterates without replaying).
+            linear.append((rows[row_of[c0 + qi]], ei[si], ts, uq, d, c0 + qi))
+        if detail:
+            badp = depth > tol
+            res.setdefault(f"{key}_pairs", []).extend(zip(rows[row_of[c0 + qi[badp]]].tolist(),
+                                                   ei[si[badp]].tolist(), depth[badp].tolist()))
+            # Where on its move each violating sample is (0: the move's start, 1: its end).
+            res.setdefault(f"{key}_t", []).extend(tq[c0 + qi[badp]].tolist())
+        worst = np.full(len(cq), -np.inf)
+        if len(qi):
+            # The pairs come sorted by query: the deepest of each run.
+            head = np.concatenate([[0], (qi[1:] != qi[:-1]).nonzero()[0] + 1])
+            worst[qi[head]] = np.maximum.reduceat(depth, head)
+        res[key] += int((worst > tol).sum())
+        # The deepest among the beads rising more than tol over the move's lowest tip: every
+        # chunking compares those (which lower pairs a chunk looks at depends on its beads).
+        elig = (self.btop[si] > s.q_low[c0 + qi] + tol - 1e-9).nonzero()[0]
+        if len(elig):
+            res[f"{key[:-1]}_max"] = max(res[f"{key[:-1]}_max"], float(depth[elig].max()))
 
 
 def check_program(program, params, tol: float) -> dict:
