@@ -135,26 +135,9 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         # (Only the count is kept: the gap costs do not change it.)
         nb, _ = seam_count(first_v[pin], last_v[pin], np.zeros(len(pin)), start_xy, D)
         stats["seams_before"] += nb
-        # Source lines of the block without its touched paths; the touched ones go after the
-        # block's last extrusion, where the source is never retracted.
         ext = program.extruding[s:t].nonzero()[0]
         ins = s + int(ext[-1]) + 1 if len(ext) else t
-        src_items: list = []
-        cur = s
-        for p in tin.tolist():
-            ls, lt = int(ps.line_start[p]), int(ps.line_stop[p])
-            if ls > cur:
-                src_items.append(("src", cur, ls))
-            cur = lt
-        if ins > cur:
-            src_items.append(("src", cur, ins))
-        # Where the printer is when the reordered paths begin: after the last kept move.
-        kept = np.ones(ins - s, bool)
-        for p in tin.tolist():
-            kept[int(ps.line_start[p]) - s:int(ps.line_stop[p]) - s] = False
-        kind = program.kind[s:ins]
-        moves = (kept & ((kind == MOVE) | (kind == ARC))).nonzero()[0]
-        here = program.xyz[s + int(moves[-1]), :2] if len(moves) else start_xy
+        src_items, here = _kept_spans(program, ps, tin, s, ins)
         # Split only where either order would plough by more than the tolerance (against
         # touched and untouched neighbours); order by anything beyond half of it.
         un = pin[~ps.touched[pin]]
@@ -209,23 +192,11 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         # order offline and live; the clock (what the budget has left) is only a safety net.
         share = max(0.0, deadline_share - (clock() - t_start)) / max(1, n_blocks_with)
         n_exp = int(cfg["max_expansions"]) // max(1, n_blocks_with)
-        groups = []
-        for members, start_pt, made in ((early.nonzero()[0], early_here, np.zeros((0, 2))),
-                                        ((~early).nonzero()[0], here, made0)):
-            if len(members) == 0:
-                groups.append(SearchResult([], 0.0, 0.0, [], 0, True))
-                continue
-            local = -np.ones(len(pieces), np.int64)
-            local[members] = np.arange(len(members))
-            m = (local[src_e] >= 0) & (local[dst_e] >= 0)
-            r = search(first[members], last[members], can_rev[members], gap_cost[members],
-                       local[src_e[m]], local[dst_e[m]], start_pt, made, D,
-                       share * len(members) / len(pieces), clock=clock,
-                       max_expansions=max(1, n_exp * len(members) // len(pieces)))
-            glob = lambda order: [(int(members[j]), rv) for j, rv in order]
-            groups.append(SearchResult(glob(r.order), r.cost, r.greedy_cost, glob(r.greedy_order),
-                                       r.expansions, r.complete))
-        g_early, g_late = groups
+        g_early, g_late = (
+            _search_group(members, first, last, can_rev, gap_cost, src_e, dst_e, start_pt, made, D,
+                          share * len(members) / len(pieces), max(1, n_exp * len(members) // len(pieces)), clock)
+            for members, start_pt, made in ((early.nonzero()[0], early_here, np.zeros((0, 2))),
+                                            ((~early).nonzero()[0], here, made0)))
         res = SearchResult(g_early.order + g_late.order, g_early.cost + g_late.cost,
                            g_early.greedy_cost + g_late.greedy_cost,
                            g_early.greedy_order + g_late.greedy_order,
@@ -233,42 +204,94 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         stats["expansions"] += res.expansions
         stats["early"] = stats.get("early", 0) + len(g_early.order)
         # Seams of the whole block: untouched in order, then the subpaths.
-        def seams_of(order):
-            jj = np.fromiter((j for j, _ in order), np.int64, len(order))
-            rr = np.fromiter((bool(r) for _, r in order), bool, len(order))[:, None]
-            fs = np.concatenate([first_v[un], np.where(rr, last[jj], first[jj])])
-            ls = np.concatenate([last_v[un], np.where(rr, first[jj], last[jj])])
-            return seam_count(fs, ls, np.zeros(len(fs)), start_xy, D)[0]
-        after = seams_of(res.order)
+        seam_ends = (first_v[un], last_v[un], first, last, start_xy, D)
+        after = _seams_of(res.order, *seam_ends)
         stats["seams_after"] += after
-        stats["seams_greedy"] += after if res.greedy_order == res.order else seams_of(res.greedy_order)
+        stats["seams_greedy"] += after if res.greedy_order == res.order else _seams_of(res.greedy_order, *seam_ends)
         base = sum(len(x) for x in sub_ps_parts)
         part = _subset(pieces, Split(np.arange(len(pieces)), sp.v0, sp.v1), res.order)
         sub_ps_parts.append(part)
-        n_early = len(g_early.order)
-        # Early pieces go in just before the block's first extrusion (the source is at the
-        # layer's Z and unretracted there), the rest after its last.
-        for it in src_items:
-            if n_early and it[1] <= fe < it[2]:
-                if fe > it[1]:
-                    items.append(("src", it[1], fe))
-                items.extend(("path", base + k, True) for k in range(n_early))
-                n_early = 0
-                if it[2] > fe:
-                    items.append(("src", fe, it[2]))
-            else:
-                if n_early and it[1] > fe:
-                    items.extend(("path", base + k, True) for k in range(n_early))
-                    n_early = 0
-                items.append(it)
-        items.extend(("path", base + k, True) for k in range(n_early))
-        items.extend(("path", base + k, True) for k in range(len(g_early.order), len(part)))
+        items.extend(_interleave(src_items, fe, base, len(g_early.order), len(part)))
         if t > ins:
             items.append(("src", ins, t))
     paths = _concat(ps, sub_ps_parts)
     # What the order could not settle is lifted: the output never ploughs.
     stats.update(lift.lift_ploughs(program, items, paths, params, float(cfg["plough_tolerance"])))
     return emit.Plan(items, paths), stats
+
+
+def _kept_spans(program: Program, ps: PathSet, tin: np.ndarray, s: int, ins: int) -> tuple[list, np.ndarray]:
+    """The source spans of lines [s, ins) without the touched paths tin, and where the printer
+    is after them (after their last move). The touched paths go after the block's last
+    extrusion (ins), where the source is never retracted."""
+    src_items: list = []
+    cur = s
+    kept = np.ones(ins - s, bool)
+    for p in tin.tolist():
+        ls, lt = int(ps.line_start[p]), int(ps.line_stop[p])
+        if ls > cur:
+            src_items.append(("src", cur, ls))
+        cur = lt
+        kept[ls - s:lt - s] = False
+    if ins > cur:
+        src_items.append(("src", cur, ins))
+    kind = program.kind[s:ins]
+    moves = (kept & ((kind == MOVE) | (kind == ARC))).nonzero()[0]
+    here = program.xyz[s + int(moves[-1]), :2] if len(moves) else program.start_xyz[s, :2]
+    return src_items, here
+
+
+def _search_group(members: np.ndarray, first: np.ndarray, last: np.ndarray, can_rev: np.ndarray,
+                  gap_cost: np.ndarray, src_e: np.ndarray, dst_e: np.ndarray, start_pt: np.ndarray,
+                  made: np.ndarray, D: float, budget_s: float, max_expansions: int,
+                  clock: Callable[[], float]) -> SearchResult:
+    """The seam search over pieces `members` (and the edges among them), numbered as among all."""
+    if len(members) == 0:
+        return SearchResult([], 0.0, 0.0, [], 0, True)
+    local = -np.ones(len(first), np.int64)
+    local[members] = np.arange(len(members))
+    m = (local[src_e] >= 0) & (local[dst_e] >= 0)
+    r = search(first[members], last[members], can_rev[members], gap_cost[members],
+               local[src_e[m]], local[dst_e[m]], start_pt, made, D, budget_s, clock=clock,
+               max_expansions=max_expansions)
+
+    def glob(order: list) -> list:
+        return [(int(members[j]), rv) for j, rv in order]
+    return SearchResult(glob(r.order), r.cost, r.greedy_cost, glob(r.greedy_order), r.expansions, r.complete)
+
+
+def _seams_of(order: list, first_un: np.ndarray, last_un: np.ndarray, first: np.ndarray, last: np.ndarray,
+              start_xy: np.ndarray, D: float) -> int:
+    """Seams of a block printed as its untouched paths in order, then the pieces in `order`."""
+    jj = np.fromiter((j for j, _ in order), np.int64, len(order))
+    rr = np.fromiter((bool(r) for _, r in order), bool, len(order))[:, None]
+    fs = np.concatenate([first_un, np.where(rr, last[jj], first[jj])])
+    ls = np.concatenate([last_un, np.where(rr, first[jj], last[jj])])
+    return seam_count(fs, ls, np.zeros(len(fs)), start_xy, D)[0]
+
+
+def _interleave(src_items: list, fe: int, base: int, n_early: int, n_part: int) -> list:
+    """A block's items: its source spans, the early pieces (base .. base + n_early - 1) just
+    before its first extrusion, line fe (the source is at the layer's Z and unretracted there),
+    and the rest of its n_part pieces after its last."""
+    items: list = []
+    left = n_early                  # early pieces not yet placed
+    for it in src_items:
+        if left and it[1] <= fe < it[2]:
+            if fe > it[1]:
+                items.append(("src", it[1], fe))
+            items.extend(("path", base + k, True) for k in range(left))
+            left = 0
+            if it[2] > fe:
+                items.append(("src", fe, it[2]))
+        else:
+            if left and it[1] > fe:
+                items.extend(("path", base + k, True) for k in range(left))
+                left = 0
+            items.append(it)
+    items.extend(("path", base + k, True) for k in range(left))
+    items.extend(("path", base + k, True) for k in range(n_early, n_part))
+    return items
 
 
 def _near_paths(ps: PathSet, touched: np.ndarray, others: np.ndarray, r: float) -> np.ndarray:
