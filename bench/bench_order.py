@@ -3,6 +3,7 @@
     .venv/bin/python bench/bench_order.py                 # every job found in bench/out/
     .venv/bin/python bench/bench_order.py kitten60_h0.4   # jobs whose name contains this
     .venv/bin/python bench/bench_order.py --stages benchy # also CPU time per stage of the ordering
+    .venv/bin/python bench/bench_order.py --repeat 5      # best of 5 runs for the CPU figures (default 3)
 
 Jobs come from bench/make_jobs.py (bench/out/<mesh>.stl + <mesh>_h*_n*_prusa.gcode). Each job
 runs the same engine twice in one process, in place (no reordering) and ordered, and prints side
@@ -74,7 +75,9 @@ def stage_timers(cpu: dict) -> list:
     return undo
 
 
-def run_job(gcode: Path, mesh_path: Path, stages: bool = False) -> dict:
+def run_job(gcode: Path, mesh_path: Path, stages: bool = False, repeat: int = 3) -> dict:
+    """Both passes and the core stage, each `repeat` times: CPU figures are the best run's (the
+    outputs are the same every time), the per-layer ordering times each layer's best."""
     from sublayer.core import emit, layers as layers_mod, pipeline
     from sublayer.core import mesh as mesh_mod
     from sublayer.core.config import defaults
@@ -94,36 +97,51 @@ def run_job(gcode: Path, mesh_path: Path, stages: bool = False) -> dict:
     inner = pipeline.order_layer
     pipeline.order_layer = timed(inner, cpu_order.append, time.process_time)
     stage_cpu: dict = {}
-    for reorder in (False, True):
-        undo = stage_timers(stage_cpu) if stages and reorder else []
-        t0, c0 = time.perf_counter(), time.process_time()
-        out: list[str] = []
-        per = []
-        state, below = emit.PrinterState(), None
-        for k in range(len(lay)):
-            a, b = int(lay.start[k]), int(lay.stop[k])
-            if k == 0 or not np.isfinite(lay.h[k]) or program.unsafe[a:b].any():
-                out.extend(program.lines[a:b])
-                below = None
-                continue
-            r, state, below = engine.layer(program, a, b, float(lay.z[k]), float(lay.h[k]), state, below, reorder)
-            out.extend(r.lines)
-            per.append(r.stats)
-        total, cpu = time.perf_counter() - t0, time.process_time() - c0
-        for mod, name, inner_fn in undo:
-            setattr(mod, name, inner_fn)
-        chk = check_program(parse(out), params, float(cfg["order"]["plough_tolerance"]))
-        res[reorder] = {"total": total, "cpu": cpu, "per": per, "check": chk, "lines": len(out)}
+    best_order = None
+    for rep in range(repeat):
+        for reorder in (False, True):
+            undo = stage_timers(stage_cpu) if stages and reorder and rep == 0 else []
+            cpu_order.clear()
+            t0, c0 = time.perf_counter(), time.process_time()
+            out: list[str] = []
+            per = []
+            state, below = emit.PrinterState(), None
+            for k in range(len(lay)):
+                a, b = int(lay.start[k]), int(lay.stop[k])
+                if k == 0 or not np.isfinite(lay.h[k]) or program.unsafe[a:b].any():
+                    out.extend(program.lines[a:b])
+                    below = None
+                    continue
+                r, state, below = engine.layer(program, a, b, float(lay.z[k]), float(lay.h[k]), state, below, reorder)
+                out.extend(r.lines)
+                per.append(r.stats)
+            total, cpu = time.perf_counter() - t0, time.process_time() - c0
+            for mod, name, inner_fn in undo:
+                setattr(mod, name, inner_fn)
+            if rep == 0:
+                chk = check_program(parse(out), params, float(cfg["order"]["plough_tolerance"]))
+                res[reorder] = {"total": total, "cpu": cpu, "per": per, "check": chk, "lines": len(out)}
+            else:
+                res[reorder]["total"] = min(res[reorder]["total"], total)
+                res[reorder]["cpu"] = min(res[reorder]["cpu"], cpu)
+            if reorder:
+                if rep == 0:
+                    res["cpu_order_staged"] = sum(cpu_order)     # the run the stage timers were on
+                best_order = np.array(cpu_order) if best_order is None else np.minimum(best_order, cpu_order)
     pipeline.order_layer = inner
-    res["cpu_order"] = np.array(cpu_order) * 1e3
+    res["cpu_order"] = best_order * 1e3
     res["stages"] = stage_cpu
+    res["repeat"] = repeat
     # The core stage as issue 3's target means it: the whole run without ordering (parse, mesh,
     # anti-alias, write; --no-reorder --no-check), CPU time.
     with tempfile.TemporaryDirectory() as tmp:
-        c0 = time.process_time()
-        pipeline.process_file(str(gcode), str(mesh_path), os.path.join(tmp, "out.gcode"), config=cfg,
-                              transform="none", reorder=False, check=False)
-        res["cpu_core"] = time.process_time() - c0
+        core = []
+        for _ in range(repeat):
+            c0 = time.process_time()
+            pipeline.process_file(str(gcode), str(mesh_path), os.path.join(tmp, "out.gcode"), config=cfg,
+                                  transform="none", reorder=False, check=False)
+            core.append(time.process_time() - c0)
+        res["cpu_core"] = min(core)
     return res
 
 
@@ -138,7 +156,7 @@ def report(name: str, r: dict) -> list[str]:
     sa = np.array([p.get("seams_after", 0) for p in touched])
     ca, co = a["check"], o["check"]
     rows = [
-        f"{name}: {r['layers']} layers, {len(touched)} reordered",
+        f"{name}: {r['layers']} layers, {len(touched)} reordered (CPU times: best of {r['repeat']} runs)",
         f"  order time per layer  p50 {np.percentile(t_order, 50):.1f} ms, p99 {np.percentile(t_order, 99):.1f} ms, "
         f"max {t_order.max():.1f} ms (budget {r['budget_ms']:.0f} ms for the search)",
         f"  order CPU per layer   p50 {np.percentile(r['cpu_order'], 50):.1f} ms, p99 {np.percentile(r['cpu_order'], 99):.1f} ms, "
@@ -162,8 +180,8 @@ def report(name: str, r: dict) -> list[str]:
     ]
     if r.get("stages"):
         st = r["stages"]
-        # With the timers on, the total carries their own small cost too.
-        rest = r["cpu_order"].sum() / 1e3 - sum(st.values())
+        # (Of the first run, the one the timers were on: its total carries their small cost too.)
+        rest = r["cpu_order_staged"] - sum(st.values())
         rows.append("  order CPU by stage    " + ", ".join(f"{k} {v:.2f} s" for k, v in
                                                         sorted(st.items(), key=lambda kv: -kv[1]))
                     + f", rest {rest:.2f} s")
@@ -173,6 +191,11 @@ def report(name: str, r: dict) -> list[str]:
 def main(argv: list[str]) -> int:
     stages = "--stages" in argv
     argv = [a for a in argv if a != "--stages"]
+    repeat = 3
+    if "--repeat" in argv:
+        i = argv.index("--repeat")
+        repeat = max(1, int(argv[i + 1]))
+        del argv[i:i + 2]
     found = jobs(argv)
     if not found:
         print("no jobs in bench/out/: run bench/make_jobs.py first", file=sys.stderr)
@@ -180,7 +203,7 @@ def main(argv: list[str]) -> int:
     cpu = subprocess.run(["sh", "-c", "lscpu | grep 'Model name'"], capture_output=True, text=True).stdout.strip()
     print(f"machine: {os.cpu_count()} cores, {cpu.split(':', 1)[-1].strip()}")
     for g, m in found:
-        r = run_job(g, m, stages)
+        r = run_job(g, m, stages, repeat)
         print("\n".join(report(g.stem, r)), flush=True)
     return 0
 

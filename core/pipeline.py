@@ -100,9 +100,11 @@ class Engine:
 def _e_change(program: Program, ps: PathSet, printed: PathSet) -> float:
     """Extrusion added (or removed) by the rewritten paths of a layer, mm of filament: what the
     printed paths lay down against what the source lines of the touched paths did."""
-    new = sum(float(printed.e[printed.path(int(p))].sum()) for p in np.nonzero(printed.touched)[0])
-    old = sum(float(program.de[ps.line_start[p]:ps.line_stop[p]].sum()) for p in np.nonzero(ps.touched)[0])
-    return new - old
+    def runs_sum(values: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
+        cs = np.concatenate([[0.0], np.cumsum(values)])
+        return float((cs[hi] - cs[lo]).sum())
+    tp, ts = np.nonzero(printed.touched)[0], np.nonzero(ps.touched)[0]
+    return runs_sum(printed.e, printed.off[tp], printed.off[tp + 1]) - runs_sum(program.de, ps.line_start[ts], ps.line_stop[ts])
 
 
 def make_engine(mesh_vertices: np.ndarray, mesh_faces: np.ndarray, params: Params, config: dict,
