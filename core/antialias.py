@@ -171,27 +171,15 @@ def candidate_moves(program: Program, a: int, b: int, exclude_roles: tuple) -> n
     return ok
 
 
-def displace(program: Program, a: int, b: int, z: float, h: float, caster, params: Params,
-             below: PointGrid | None = None) -> PathSet:
-    """Anti-alias the extruding paths of lines [a, b) of a layer at height z, thickness h.
-
-    `below` holds the previous layer's raised vertices (XY, delta): where a bead below was raised,
-    this layer's bead there is thinner and gets less material (paper, section 3.3).
-    """
-    ok = candidate_moves(program, a, b, params.exclude_roles)
-    if not ok.any() or not np.isfinite(h):
-        return empty(z, h)
-    idx = np.nonzero(ok)[0] + a
-    # Paths: runs of consecutive candidate lines.
-    brk = np.concatenate([[True], np.diff(idx) > 1])
-    p_of = np.cumsum(brk) - 1
-    n_paths = int(p_of[-1]) + 1
-    line_start = idx[brk]
-    line_stop = idx[np.concatenate([brk[1:], [True]])] + 1
-
+def _resample(program: Program, idx: np.ndarray, brk: np.ndarray, p_of: np.ndarray, n_paths: int,
+              step: float) -> tuple:
+    """The vertices of the paths made of lines idx (a path starts where brk is set; p_of: the
+    path of each line), every line cut in pieces no longer than step. Returns xyz (Z not set),
+    off (path p's vertices are off[p] .. off[p + 1] - 1), is_first (a path's start vertex),
+    seg_of_v (each vertex's line, as an index into idx; -1 at a path's start), pieces (per line)
+    and original (a vertex that ends its line or starts a path: never merged away)."""
     start = program.start_xyz[idx]
     end = program.xyz[idx]
-    step = params.resample * params.w
     seg_len = np.linalg.norm(end[:, :2] - start[:, :2], axis=1)
     pieces = np.maximum(1, np.ceil(seg_len / step - 1e-9).astype(np.int64))
     # An arc is followed along its curve, in pieces no longer than a straight line's; once
@@ -222,7 +210,6 @@ def displace(program: Program, a: int, b: int, z: float, h: float, caster, param
     xyz[~is_first] = pts
     seg_of_v = np.full(nv, -1, np.int64)
     seg_of_v[~is_first] = piece_seg
-    # An original vertex ends its segment (or starts a path): it is never merged away.
     original = is_first.copy()
     original[~is_first] = k_in_seg == pieces[piece_seg] - 1
     if arcs:
@@ -230,6 +217,51 @@ def displace(program: Program, a: int, b: int, z: float, h: float, caster, param
         on_arc = np.zeros(len(idx), bool)
         on_arc[list(arcs)] = True
         original[~is_first] |= on_arc[piece_seg]
+    return xyz, off, is_first, seg_of_v, pieces, original
+
+
+def _merge(delta: np.ndarray, thick: np.ndarray, f_out: np.ndarray, e_out: np.ndarray, original: np.ndarray,
+           off: np.ndarray, q: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pieces merged back where nothing varies: flat runs at one height and thickness (to q),
+    same feed. Returns the vertices kept, the paths' new offsets and each kept vertex's
+    extrusion (its segment absorbs that of the pieces merged into it)."""
+    qd = np.round(delta / q)
+    qt = np.round(thick / q)
+    keep = np.ones(len(delta), bool)
+    inner = np.nonzero(~original)[0]      # never a path start nor a segment end
+    same_left = (qd[inner] == qd[inner - 1]) & (qt[inner] == qt[inner - 1])
+    same_right = (qd[inner] == qd[inner + 1]) & (qt[inner] == qt[inner + 1])
+    same_f = np.abs(f_out[inner] - f_out[inner + 1]) < 0.05
+    keep[inner[same_left & same_right & same_f]] = False
+    e_cum = np.cumsum(e_out)
+    kept = np.nonzero(keep)[0]
+    new_e = np.diff(np.concatenate([[0.0], e_cum[kept]]))
+    new_off = np.searchsorted(kept, off)
+    new_e[new_off[:-1]] = 0.0
+    return kept, new_off, new_e
+
+
+def displace(program: Program, a: int, b: int, z: float, h: float, caster, params: Params,
+             below: PointGrid | None = None) -> PathSet:
+    """Anti-alias the extruding paths of lines [a, b) of a layer at height z, thickness h.
+
+    `below` holds the previous layer's raised vertices (XY, delta): where a bead below was raised,
+    this layer's bead there is thinner and gets less material (paper, section 3.3).
+    """
+    ok = candidate_moves(program, a, b, params.exclude_roles)
+    if not ok.any() or not np.isfinite(h):
+        return empty(z, h)
+    idx = np.nonzero(ok)[0] + a
+    # Paths: runs of consecutive candidate lines.
+    brk = np.concatenate([[True], np.diff(idx) > 1])
+    p_of = np.cumsum(brk) - 1
+    n_paths = int(p_of[-1]) + 1
+    line_start = idx[brk]
+    line_stop = idx[np.concatenate([brk[1:], [True]])] + 1
+
+    xyz, off, is_first, seg_of_v, pieces, original = _resample(program, idx, brk, p_of, n_paths,
+                                                                params.resample * params.w)
+    nv = len(xyz)
     xyz[:, 2] = z
 
     # Cast, keep top-facing hits in the window, clamp to the thickness bounds.
@@ -272,25 +304,8 @@ def displace(program: Program, a: int, b: int, z: float, h: float, caster, param
     touched = np.zeros(n_paths, bool)
     np.logical_or.at(touched, path_of_v, changed_v)
 
-    # Merge pieces back where nothing varies: flat runs at one height and thickness, same feed.
-    q = params.merge_tol
-    qd = np.round(delta / q)
-    qt = np.round(thick / q)
-    keep = np.ones(nv, bool)
-    inner = np.nonzero(~original)[0]      # never a path start nor a segment end
-    same_left = (qd[inner] == qd[inner - 1]) & (qt[inner] == qt[inner - 1])
-    same_right = (qd[inner] == qd[inner + 1]) & (qt[inner] == qt[inner + 1])
-    same_f = np.abs(f_out[inner] - f_out[inner + 1]) < 0.05
-    keep[inner[same_left & same_right & same_f]] = False
-    # A kept vertex's segment absorbs the extrusion of the pieces merged into it.
-    e_cum = np.cumsum(e_out)
-    kept = np.nonzero(keep)[0]
-    new_e = np.diff(np.concatenate([[0.0], e_cum[kept]]))
-    new_off = np.searchsorted(kept, off)
-    new_e[new_off[:-1]] = 0.0
-    # Drop the merged vertices.
+    kept, new_off, e_final = _merge(delta, thick, f_out, e_out, original, off, params.merge_tol)
     xyz, delta, f_out = xyz[kept], delta[kept], f_out[kept]
-    e_final = new_e
 
     roles = [program.roles[r] for r in program.role[line_start]]
     n_touched = int(touched.sum())
