@@ -330,3 +330,43 @@ def test_any_plan_prints_the_sources_extrusions_and_ends_where_the_source_does(s
     # count differs by what the anti-aliasing changed in the extrusions, nothing else.
     extra = out.de[out.extruding].sum() - prog.de[prog.extruding].sum()
     assert abs(out.e_file[-1] - prog.e_file[-1] - (extra if rel else 0.0)) < 1e-4
+
+
+def test_a_layers_lifts_in_one_query_are_each_travels_own():
+    """plan_travels.lifts asks Beads.need once for every travel of an ordered layer (the
+    source's and the writer's): each answer must be what that travel alone gets."""
+    from pathlib import Path
+    from sublayer.core import antialias, emit, layers, mesh, order, pipeline
+    from sublayer.core.config import defaults
+    root = Path(__file__).resolve().parent.parent / "fixtures"
+    prog = parse((root / "gcode/roof_h0.6_prusa_rel.gcode").read_text())
+    cfg = defaults()
+    lay = layers.split(prog)
+    params = pipeline.params_for(prog, cfg)
+    m, _ = mesh.load_mesh(str(root / "meshes/roof.stl"))
+    placed = pipeline.place_for(prog, lay, m, "none", params, "roof")
+    engine = pipeline.make_engine(placed.vertices, placed.faces, params, cfg)
+    checked = {"source": 0, "planned": 0}
+    lifted = set()
+    for k in range(1, len(lay)):
+        a, b = int(lay.start[k]), int(lay.stop[k])
+        ps = antialias.displace(prog, a, b, float(lay.z[k]), float(lay.h[k]), engine.caster, params)
+        if not ps.touched.any():
+            continue
+        plan, _ = order.order_layer(prog, a, b, ps, params, cfg["order"])
+        w = emit._Writer(prog, a, ps, plan, params, emit.PrinterState())
+        item_of_line = {i: pos for pos, it in enumerate(plan.items) if it[0] == "src" for i in range(it[1], it[2])}
+
+        def alone(start, end, before):
+            return float(w.beads.need(np.array([start], float), np.array([end], float), before)[0])
+        for i, v in w.travel_need.items():
+            assert v == alone(prog.start_xyz[i, :2], prog.xyz[i, :2], item_of_line[i])
+            checked["source"] += 1
+        for key, (start, v) in w.planned.items():
+            end, before = (prog.xyz[key[1], :2], item_of_line[key[1]]) if key[0] == "src" else (key[1], key[0])
+            assert v == alone(start, end, before)
+            checked["planned"] += 1
+            lifted.add(bool(np.isfinite(v)))
+    # The roof's ordered layers have travels of both kinds, and writer's travels with a bead in
+    # reach and without.
+    assert checked["source"] > 0 and checked["planned"] > 0 and lifted == {True, False}
