@@ -85,22 +85,10 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
     z = np.zeros(0, np.int64)
     if len(paths) == 0 or counts.sum() == 0:
         return np.zeros(0), z, np.zeros(0), np.zeros(0), np.zeros(0)
-    starts = off[:-1][paths]
-    verts = ranges(starts, counts)
     path_of_v = path_of_vertex(off)
-    nv = len(path_of_v)
-    chosen = np.zeros(nv + 1, bool)
-    chosen[verts] = True
-    segs = verts[chosen[verts + 1] & (path_of_v[np.minimum(verts + 1, nv - 1)] == path_of_v[verts])]
     xyz = ps.xyz
-    # Samples: every vertex and every segment's mid-point (enough to see where an order flips;
-    # the checker samples every w/2).
-    qs = segs
-    if keys is not None and not own_only:
-        qs = segs[(np.asarray(keys[0]) != -1)[path_of_v[segs]]]       # no fixed mid-points
-    pos = np.concatenate([verts.astype(float), qs + 0.5])
-    qxyz = np.concatenate([xyz[verts], xyz[qs] + (xyz[qs + 1] - xyz[qs]) * 0.5])
-    q_path = path_of_v[np.concatenate([verts, qs])]
+    verts, segs, pos, qxyz, q_path = _pair_samples(ps, paths, counts, path_of_v,
+                                                   None if keys is None or own_only else keys[0])
     skip = None if keys is None else (np.asarray(keys[0])[q_path], np.asarray(keys[1])[path_of_v[segs]])
     only = (q_path, path_of_v[segs]) if own_only else None
     if wanted is not None:
@@ -163,10 +151,39 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
         ok = ok.nonzero()[0]
         qi, si, d, t, g, dz = qi[ok], si[ok], d[ok], t[ok], g[ok], dz[ok]
     q = pos[qi]
-    if ident is None:
-        ident = path_of_v
+    far = _not_one_bead(ps, q, g, t, path_of_v if ident is None else ident, arc, own)
+    out = (q, g, dz, d, t) if far.all() else (q[far], g[far], dz[far], d[far], t[far])
+    if stash is not None:
+        stash["pairs"] = out
+    return out
+
+
+def _pair_samples(ps: PathSet, paths: np.ndarray, counts: np.ndarray, path_of_v: np.ndarray,
+                  sample_key: np.ndarray | None) -> tuple:
+    """What interference_pairs pairs: the vertices of `paths` and their segments (by start
+    vertex), and the samples, every vertex and every segment's mid-point (enough to see where
+    an order flips; the checker samples every w/2), as positions (a vertex index, +0.5 for a
+    mid-point), points and paths. A fixed path (sample_key -1) has no mid-point samples."""
+    nv = len(path_of_v)
+    xyz = ps.xyz
+    verts = ranges(ps.off[:-1][paths], counts)
+    chosen = np.zeros(nv + 1, bool)
+    chosen[verts] = True
+    segs = verts[chosen[verts + 1] & (path_of_v[np.minimum(verts + 1, nv - 1)] == path_of_v[verts])]
+    qs = segs if sample_key is None else segs[(np.asarray(sample_key) != -1)[path_of_v[segs]]]
+    pos = np.concatenate([verts.astype(float), qs + 0.5])
+    qxyz = np.concatenate([xyz[verts], xyz[qs] + (xyz[qs + 1] - xyz[qs]) * 0.5])
+    q_path = path_of_v[np.concatenate([verts, qs])]
+    return verts, segs, pos, qxyz, q_path
+
+
+def _not_one_bead(ps: PathSet, q: np.ndarray, g: np.ndarray, t: np.ndarray, ident: np.ndarray,
+                  arc: np.ndarray | None, own: float) -> np.ndarray:
+    """Mask of the pairs (sample position q, segment g at t) that are neighbours, not one bead:
+    on different original paths (ident per vertex), or `own` or more apart along one (arc:
+    where on its original path each vertex is)."""
+    nv = len(ident)
     qv = np.floor(q).astype(np.int64)
-    # Only pairs on one path can be one bead (within `own` along it).
     same = ident[qv] == ident[g]
     far = ~same
     ks = same.nonzero()[0]
@@ -178,10 +195,7 @@ def interference_pairs(ps: PathSet, paths: np.ndarray, params: Params, e: float,
         q_arc = np.where(qk > qvk, arc[qvk] + (qk - qvk) * (arc[np.minimum(qvk + 1, nv - 1)] - arc[qvk]), arc[qvk])
         b_arc = arc[gk] + np.sign(arc[gk + 1] - arc[gk]) * t[ks] * seg_len
         far[ks] = np.abs(q_arc - b_arc) >= own
-    out = (q, g, dz, d, t) if far.all() else (q[far], g[far], dz[far], d[far], t[far])
-    if stash is not None:
-        stash["pairs"] = out
-    return out
+    return far
 
 
 def _wanted_reach(e: float, span: float, wanted: float, params: Params) -> float:
