@@ -16,8 +16,10 @@
    would still plough.
 
 Untouched paths print first, in their source order, as source lines; the touched subpaths follow
-as rewritten paths reached by the writer's own travels. Work is done per object block (between
-M486 / EXCLUDE_OBJECT / "; printing object" markers) so a cancelled object stays cancelled.
+as rewritten paths reached by the writer's own travels. Work is done per block: between object
+markers (M486 / EXCLUDE_OBJECT / "; printing object"), so a cancelled object stays cancelled,
+and between tool changes, filament changes, pauses and flow factors (T<n>, M600, M601, M0,
+M1, M25, M125, M221), so no path moves across one.
 """
 from __future__ import annotations
 
@@ -34,7 +36,7 @@ from .antialias import Params, PathSet, path_of_vertex
 from .gcode import ARC, MOVE, Program
 from .graph import _close_early, _early_pieces, break_cycles, constraint_edges
 from .seams import Contour, SearchResult, search, seam_count
-from .spatial import PointGrid
+from .spatial import PointGrid, sample_segments
 from .split import _head, _pieces, _turnable, _whole, reversible, split_all
 
 DEFAULTS = {"enabled": True, "time_budget": 100, "seam_distance": 4.0,
@@ -42,6 +44,10 @@ DEFAULTS = {"enabled": True, "time_budget": 100, "seam_distance": 4.0,
             "split_depth": 0.02, "max_expansions": 600}
 _OBJECT_MARK = re.compile(r"^\s*(M486\b|EXCLUDE_OBJECT_(START|END)\b|;\s*(printing object|stop printing object))",
                           re.I)
+# What a path must never be moved across: a tool change (it would print with the other tool;
+# Tx, Tc and T? are Prusa's MMU selects), a filament change or pause (M600, M601, M0, M1, M25, M125), a flow factor (M221). Line numbers
+# and checksums may come with them.
+_BARRIER = re.compile(r"^[ \t]*(?:N-?\d+[ \t]*)?(?:T(?:\d+|[xc?])|M600|M601|M0|M1|M25|M125|M221)(?![\d.])", re.I | re.M)
 
 
 @dataclass
@@ -54,14 +60,18 @@ class Split:
 
 
 def _blocks(program: Program, a: int, b: int) -> list[tuple[int, int]]:
+    """Lines [a, b) in the blocks the ordering works on one by one: cut at every object mark (so
+    a cancelled object stays cancelled) and every barrier (_BARRIER)."""
     # Every object mark has one of these words (ASCII text: as the pattern's case-folding
-    # sees it): one look over the layer's text rules most layers out before the line-by-line match.
+    # sees it), and a barrier is found by one multi-line search: one look over the layer's text
+    # rules most layers out before the line-by-line match.
     text = "\n".join(program.lines[a:b])
     if text.isascii():
         low = text.lower()
-        if "m486" not in low and "exclude_object_" not in low and "printing object" not in low:
+        if "m486" not in low and "exclude_object_" not in low and "printing object" not in low \
+                and _BARRIER.search(text) is None:
             return [(a, b)] if b > a else []
-    marks = [i for i in range(a, b) if _OBJECT_MARK.match(program.lines[i])]
+    marks = [i for i in range(a, b) if _OBJECT_MARK.match(program.lines[i]) or _BARRIER.match(program.lines[i])]
     cuts = [a] + [m for m in marks if m > a] + [b]
     return [(cuts[i], cuts[i + 1]) for i in range(len(cuts) - 1) if cuts[i + 1] > cuts[i]]
 
@@ -123,10 +133,12 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
     items: list = []
     blocks = _blocks(program, a, b)
     paths_in = [((ps.line_start >= s) & (ps.line_start < t)).nonzero()[0] for s, t in blocks]
-    n_blocks_with = sum(1 for pin in paths_in if ps.touched[pin].any())
+    reach = interference.eps(params.w, params.tau, params.alpha_deg, ps.h) + params.w
+    touch = _with_later_neighbours(ps, paths_in, reach)
+    n_blocks_with = sum(1 for pin in paths_in if touch[pin].any())
     sub_ps_parts: list = []
     for (s, t), pin in zip(blocks, paths_in):
-        tin = pin[ps.touched[pin]]
+        tin = pin[touch[pin]]
         start_xy = program.start_xyz[s, :2]
         if len(tin) == 0:
             items.append(("src", s, t))
@@ -140,8 +152,8 @@ def order_layer(program: Program, a: int, b: int, ps: PathSet, params: Params,
         src_items, here = _kept_spans(program, ps, tin, s, ins)
         # Split only where either order would plough by more than the tolerance (against
         # touched and untouched neighbours); order by anything beyond half of it.
-        un = pin[~ps.touched[pin]]
-        near = _near_paths(ps, tin, un, interference.eps(params.w, params.tau, params.alpha_deg, ps.h) + params.w)
+        un = pin[~touch[pin]]
+        near = _near_paths(ps, tin, un, reach)
         stash: dict = {}
         # A path that ploughs itself only one way round (a zigzag going downhill) is turned round
         # before any splitting: one reversal instead of a cut per line.
@@ -292,6 +304,39 @@ def _interleave(src_items: list, fe: int, base: int, n_early: int, n_part: int) 
     items.extend(("path", base + k, True) for k in range(left))
     items.extend(("path", base + k, True) for k in range(n_early, n_part))
     return items
+
+
+def _with_later_neighbours(ps: PathSet, paths_in: list, r: float) -> np.ndarray:
+    """ps.touched, and every untouched path of a block within r of a path worked on in an
+    earlier block. No order can put such a path before the other (a block is a tool, an object),
+    and only a rewritten path can be lifted over what it would plough: it is worked on too (its
+    heights stay the layer's unless the lift raises them).
+
+    Paths are compared along their segments, not at their vertices (a flat run is one long
+    segment): samples every r/4, paired within r + r/4, which finds every pair of paths within
+    r (and a few a little farther)."""
+    touch = ps.touched.copy()
+    if len(paths_in) < 2:
+        return touch
+    step = r / 4
+    path_of_v = path_of_vertex(ps.off)
+    v = np.arange(len(path_of_v))
+    seg = v[:-1][path_of_v[1:] == path_of_v[:-1]]
+    pts, k = sample_segments(ps.xyz[seg, :2], ps.xyz[seg + 1, :2], step)
+    lone = (ps.off[1:] - ps.off[:-1]) == 1                  # a path of one vertex
+    pts = np.concatenate([pts, ps.xyz[ps.off[:-1][lone], :2]])
+    path = np.concatenate([path_of_v[seg][k], lone.nonzero()[0]])
+    done = np.zeros(len(ps), bool)
+    for pin in paths_in:
+        later = np.zeros(len(ps), bool)
+        later[pin[~touch[pin]]] = True
+        q = later[path]
+        if done.any() and q.any():
+            b = done[path]
+            qi, _ = PointGrid(pts[b], np.ones(int(b.sum())), r + step).pairs(pts[q], r + step)
+            touch[path[q][qi]] = True
+        done[pin[touch[pin]]] = True
+    return touch
 
 
 def _near_paths(ps: PathSet, touched: np.ndarray, others: np.ndarray, r: float) -> np.ndarray:

@@ -51,6 +51,20 @@ def test_stream_equals_offline(tmp_path, gfile, mfile):
     assert live == commands(offline.read_text())
 
 
+def test_a_two_tool_stream_with_its_comments_equals_offline(tmp_path):
+    """A host that keeps comments (the wipe tower is labelled): the live engine orders within
+    each tool's block as the offline command does."""
+    text = (G / "wedge10_h0.6_prusa_2tools.gcode").read_text()
+    offline = tmp_path / "out.gcode"
+    cfg = defaults()
+    stats = pipeline.process_file(str(G / "wedge10_h0.6_prusa_2tools.gcode"), str(M / "wedge10.stl"), str(offline),
+                                  config=cfg, transform="none")
+    assert stats["vertices_displaced"] > 0 and stats["subpaths"] > 0
+    mesh, _ = mesh_mod.load_mesh(M / "wedge10.stl")
+    live = stream_through(stream.make_engine(mesh, "none", cfg), [l for l in text.split("\n") if l])
+    assert live == [l for l in offline.read_text().split("\n") if l]
+
+
 def test_auto_registration_finds_a_shifted_mesh(tmp_path):
     text = strip_comments((G / "dome_h0.6_prusa_rel.gcode").read_text())
     mesh, _ = mesh_mod.load_mesh(M / "dome.stl")

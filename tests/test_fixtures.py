@@ -150,10 +150,12 @@ def test_gcode_is_in_the_mesh_frame(name):
     lo, hi = pts.min(0), pts.max(0)
     ext = _extrusions(_read(name))
     xyz = np.array([e[:3] for e in ext])
+    # A wipe tower stands beside the object, and the skirt goes round both.
+    body = np.array([e[:3] for e in ext if not e[3].lower().startswith(("skirt", "wipe"))])
+    framed = body if any("wipe" in e[3].lower() for e in ext) else xyz
     # Every slicer here centres nothing itself: the print's centre is the mesh's centre.
-    centre = (xyz[:, :2].min(0) + xyz[:, :2].max(0)) / 2
+    centre = (framed[:, :2].min(0) + framed[:, :2].max(0)) / 2
     assert np.allclose(centre, (lo[:2] + hi[:2]) / 2, atol=0.5), name
-    body = np.array([e[:3] for e in ext if not e[3].lower().startswith("skirt")])
     if any(e[3] for e in ext):  # typed files: the object's own paths lie inside the mesh
         assert (body[:, :2] >= lo[:2] - 0.01).all() and (body[:, :2] <= hi[:2] + 0.01).all()
     top = xyz[:, 2].max()

@@ -4,6 +4,7 @@ field instead of a mesh) for the corner cases; hypothesis for the graph properti
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -1143,3 +1144,71 @@ def test_model_sides_is_the_rolled_even_odd_rule(sizes, seed):
                     x = p[0] + (probe[1] - p[1]) * (q[0] - p[0]) / (q[1] - p[1])
                 inside += bool(x > probe[0])
         assert side == (1.0 if inside % 2 else -1.0)
+
+
+@pytest.mark.parametrize("change", ["T1", "Tc", "M600", "M221 S90", "N12 T1*33"])
+def test_no_path_is_moved_across_a_tool_change(change):
+    """A touched path printed by T0 must not be reordered after the T1 that follows it (nor
+    across a filament change or a flow change): it would print with the other tool."""
+    a_path = np.array([[0.0, 0.0], [10.0, 0.0]])              # raised by the field: touched
+    b_path = np.array([[0.0, 5.0], [10.0, 5.0]])              # flat: untouched
+    c_path = np.array([[0.0, 10.0], [10.0, 10.0]])            # flat, after the change
+    text = gcode_layer([a_path, b_path])
+    text += "\n" + change + "\n" + gcode_layer([c_path]).split("\n", 7)[7]
+    field = lambda x, y: np.where(np.abs(y) < 0.5, 0.2, 0.0)
+    program, (a, b), ps, plan, stats, out = run_layer(text, field)
+    assert ps.touched.any()
+    cut = next(i for i, ln in enumerate(out.lines) if ln.strip() == change)
+    before = out.extruding[:cut]
+    ys = np.round(out.xyz[:, 1], 3)
+    # A and B are printed before the change, C after it, whatever the order within each side.
+    assert set(ys[:cut][before]) == {0.0, 5.0}
+    assert set(ys[cut:][out.extruding[cut:]]) == {10.0}
+    assert (coverage(ext_segments(program, a, b), ext_segments(out, 0, len(out))) == 1).all()
+
+
+def _segments_by_tool(program, tool: int) -> dict:
+    """Extrusion segments of a program by the tool that prints them (`tool` at its start)."""
+    tools = np.zeros(len(program), np.int64)
+    for i, ln in enumerate(program.lines):
+        m = re.match(r"^\s*T(\d+)\s*$", ln)
+        if m:
+            tool = int(m.group(1))
+        tools[i] = tool
+    ext = program.extruding
+    return {t: (program.start_xyz[ext & (tools == t), :2], program.xyz[ext & (tools == t), :2])
+            for t in np.unique(tools[ext]).tolist()}
+
+
+def test_a_two_tool_file_keeps_every_extrusion_on_its_tool():
+    """PrusaSlicer's two-extruder wedge (perimeters T0, infill T1, a tool change in every
+    layer): ordered, every source extrusion of a layer is printed once, by the tool that
+    printed it, and nothing ploughs."""
+    cfg = defaults()
+    program = parse((GCODE / "wedge10_h0.6_prusa_2tools.gcode").read_text())
+    lay = layers_mod.split(program)
+    params = pipeline.params_for(program, cfg)
+    mesh, _ = mesh_mod.load_mesh(str(MESHES / "wedge10.stl"))
+    placed = pipeline.place_for(program, lay, mesh, "none", params, "2tools")
+    engine = pipeline.make_engine(placed.vertices, placed.faces, params, cfg)
+    state, below, tool, moved, changes = emit.PrinterState(), None, 0, 0, 0
+    for k in range(1, len(lay)):
+        a, b = int(lay.start[k]), int(lay.stop[k])
+        tool = next((int(ln.strip()[1:]) for ln in reversed(program.lines[:a]) if re.match(r"^T\d+\s*$", ln)), 0)
+        start = State(*program.xyz[a - 1], e=program.e_file[a - 1], f=program.f[a - 1],
+                      rel_e=bool(program.rel_e[a - 1]))
+        res, state, below = engine.layer(program, a, b, float(lay.z[k]), float(lay.h[k]), state, below)
+        out = parse(res.lines, start=start)
+        src, got = _segments_by_tool(parse(program.lines[a:b], start=start), tool), _segments_by_tool(out, tool)
+        assert set(src) == set(got), f"layer {k}"
+        for t in src:
+            assert (coverage(src[t], got[t]) == 1).all(), f"layer {k}, tool {t}"
+        moved += res.stats.get("subpaths", 0) > res.stats.get("touched", 0)
+        changes += len(src) > 1
+    assert moved > 0 and changes > 0          # paths were split and moved, in layers with two tools
+    # A tool's paths print after the other tool's whatever the order: those next to raised beads
+    # of the tool before are worked on and lifted, so nothing ploughs (in place, much does).
+    lines, _ = pipeline.process_program(program, engine, reorder=True)
+    flat, _ = pipeline.process_program(program, engine, reorder=False)
+    assert check_program(parse(lines), params, 0.02)["ploughs"] == 0
+    assert check_program(parse(flat), params, 0.02)["ploughs"] > 100
