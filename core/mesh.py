@@ -502,6 +502,11 @@ def _diagnose(mesh_size: np.ndarray, ext_size: np.ndarray, size_tol: np.ndarray)
         if np.all(np.abs(size * factor - ext_size) <= size_tol + 0.03 * ext_size):
             turned = f"{turn} and " if turn else ""
             return f"the mesh looks {turned}scaled x{factor:.3g} in the slicer; export the mesh the slicer printed"
+    if abs(sz - ext_size[2]) <= size_tol[2] and np.all(ext_size[:2] >= mesh_size[:2] - size_tol[:2]):
+        # The right height and at least the mesh's footprint: something printed beside it.
+        return ("the extrusion is wider than the mesh at its height: a wipe tower, a draft shield or "
+                "another object? Without the slicer's comments (role labels) they cannot be told "
+                "apart; give the file with its comments")
     ratio = float(np.max(ext_size[:2]) / max(float(np.max(mesh_size[:2])), 1e-12))
     if ratio > 5:
         return "is the mesh in metres or Y-up?"

@@ -65,6 +65,21 @@ def test_a_two_tool_stream_with_its_comments_equals_offline(tmp_path):
     assert live == [l for l in offline.read_text().split("\n") if l]
 
 
+def test_a_wipe_tower_without_comments_is_refused_offline_and_passed_through_live(tmp_path):
+    """Stripped of its role labels, a wipe tower is extrusion like the object's: offline the
+    mesh is refused with a one-line error that says so, live the print passes through."""
+    text = strip_comments((G / "wedge10_h0.6_prusa_2tools.gcode").read_text())
+    src = tmp_path / "in.gcode"
+    src.write_text(text)
+    with pytest.raises(mesh_mod.MeshError, match="wipe tower"):
+        pipeline.process_file(str(src), str(M / "wedge10.stl"), str(tmp_path / "out.gcode"), transform="none")
+    mesh, _ = mesh_mod.load_mesh(M / "wedge10.stl")
+    eng = stream.make_engine(mesh, "auto", defaults())
+    lines = [l for l in text.split("\n") if l]
+    assert stream_through(eng, lines) == lines
+    assert "does not match" in eng.status()["placement_error"]
+
+
 def test_auto_registration_finds_a_shifted_mesh(tmp_path):
     text = strip_comments((G / "dome_h0.6_prusa_rel.gcode").read_text())
     mesh, _ = mesh_mod.load_mesh(M / "dome.stl")
