@@ -45,9 +45,12 @@ DEFAULTS = {"enabled": True, "time_budget": 100, "seam_distance": 4.0,
 _OBJECT_MARK = re.compile(r"^\s*(M486\b|EXCLUDE_OBJECT_(START|END)\b|;\s*(printing object|stop printing object))",
                           re.I)
 # What a path must never be moved across: a tool change (it would print with the other tool;
-# Tx, Tc and T? are Prusa's MMU selects), a filament change or pause (M600, M601, M0, M1, M25, M125), a flow factor (M221). Line numbers
-# and checksums may come with them.
-_BARRIER = re.compile(r"^[ \t]*(?:N-?\d+[ \t]*)?(?:T(?:\d+|[xc?])|M600|M601|M0|M1|M25|M125|M221)(?![\d.])", re.I | re.M)
+# Tx, Tc and T? are Prusa's MMU selects), a filament change or pause (M600, M601, M0, M1, M25,
+# M125), a flow factor (M221). Line numbers and checksums may come with them.
+_BARRIER_CODE = r"[ \t]*(?:n-?\d+[ \t]*)?(?:t(?:\d|[xc?])|m(?:600|601|0|1|25|125|221)(?![\d.]))"
+_BARRIER = re.compile("^" + _BARRIER_CODE, re.I)
+# The same at any line start of a layer's lower-cased text, "\n" before it: one quick look.
+_BARRIER_IN = re.compile("\n" + _BARRIER_CODE)
 
 
 @dataclass
@@ -69,7 +72,7 @@ def _blocks(program: Program, a: int, b: int) -> list[tuple[int, int]]:
     if text.isascii():
         low = text.lower()
         if "m486" not in low and "exclude_object_" not in low and "printing object" not in low \
-                and _BARRIER.search(text) is None:
+                and _BARRIER_IN.search("\n" + low) is None:
             return [(a, b)] if b > a else []
     marks = [i for i in range(a, b) if _OBJECT_MARK.match(program.lines[i]) or _BARRIER.match(program.lines[i])]
     cuts = [a] + [m for m in marks if m > a] + [b]

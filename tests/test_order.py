@@ -1212,3 +1212,16 @@ def test_a_two_tool_file_keeps_every_extrusion_on_its_tool():
     flat, _ = pipeline.process_program(program, engine, reorder=False)
     assert check_program(parse(lines), params, 0.02)["ploughs"] == 0
     assert check_program(parse(flat), params, 0.02)["ploughs"] > 100
+
+
+@pytest.mark.parametrize("line,cuts", [("T1", True), ("  t0", True), ("Tc", True), ("N5 M600*12", True), ("M1", True),
+                                       ("M0 ; wait", True), ("M221 S95", True), ("M25", True), ("M125", True),
+                                       ("M104 S200", False), ("M106 S255", False), ("M117 T1", False),
+                                       ("M250", False), ("; T1", False), ("G1 X1 Y1 E1", False)])
+def test_blocks_are_cut_at_barriers_and_only_there(line, cuts):
+    """The quick look over the layer's text and the line-by-line match agree: a barrier cuts the
+    layer there, a lookalike (M104, M117 T1, a comment) does not."""
+    lines = ["G1 X0 Y0 E1", "G1 X1 Y0 E1", line, "G1 X2 Y0 E1", "G1 X3 Y0 E1"]
+    program = parse("\n".join(lines))
+    want = [(0, 2), (2, len(lines))] if cuts else [(0, len(lines))]
+    assert order._blocks(program, 0, len(lines)) == want
