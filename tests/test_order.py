@@ -1217,7 +1217,9 @@ def test_a_two_tool_file_keeps_every_extrusion_on_its_tool():
 @pytest.mark.parametrize("line,cuts", [("T1", True), ("  t0", True), ("Tc", True), ("N5 M600*12", True), ("M1", True),
                                        ("M0 ; wait", True), ("M221 S95", True), ("M25", True), ("M125", True),
                                        ("M104 S200", False), ("M106 S255", False), ("M117 T1", False),
-                                       ("M250", False), ("; T1", False), ("G1 X1 Y1 E1", False)])
+                                       ("M250", False), ("; T1", False), ("G1 X1 Y1 E1", False),
+                                       ("G92 X0 Y0", True), ("G92 Z1.2", True), ("M218 T1 X25", True),
+                                       ("G92 E0", False), ("G92 E0 ; X", False), ("G920 X1", False)])
 def test_blocks_are_cut_at_barriers_and_only_there(line, cuts):
     """The quick look over the layer's text and the line-by-line match agree: a barrier cuts the
     layer there, a lookalike (M104, M117 T1, a comment) does not."""
