@@ -19,7 +19,9 @@ Untouched paths print first, in their source order, as source lines; the touched
 as rewritten paths reached by the writer's own travels. Work is done per block: between object
 markers (M486 / EXCLUDE_OBJECT / "; printing object"), so a cancelled object stays cancelled,
 and between tool changes, filament changes, pauses, flow factors and new frames (T<n>, M600,
-M601, M0, M1, M25, M125, M221, G92 X/Y/Z, M206, M218), so no path moves across one.
+M601, M0, M1, M25, M125, M221, G92 X/Y/Z, M206, M218), so no path moves across one. An
+untouched path within reach of a path worked on in an earlier block is worked on too: it prints
+after that block whatever the order, and only a rewritten path can be lifted.
 """
 from __future__ import annotations
 
