@@ -924,11 +924,12 @@ def test_mirrored_pairs_are_the_pairs_of_the_turned_paths(seed, n_paths, span, m
     def distinct(r):
         # A foot a hair inside a segment next to its clamped twin at the joint (the same point,
         # distance equal within local_nearest's 1e-9) is kept or not by the rounding of the side
-        # the segments are walked from: one point, so one pair.
+        # the segments are walked from: one point, so one pair (its height difference may be
+        # a few micrometres off its twin's).
         keep = np.ones(len(r), bool)
         for i in range(1, len(r)):
             same = ((r[:i, 0] == r[i, 0]) & (np.abs(r[:i, 1] - r[i, 1]) < 1e-3) &
-                    (np.abs(r[:i, 2:] - r[i, 2:]) < 1e-6).all(axis=1) & keep[:i])
+                    (np.abs(r[:i, 2:] - r[i, 2:]) < 1e-4).all(axis=1) & keep[:i])
             keep[i] = not same.any()
         return r[keep]
 
@@ -936,10 +937,11 @@ def test_mirrored_pairs_are_the_pairs_of_the_turned_paths(seed, n_paths, span, m
     assert len(a) == len(b)
     assert np.array_equal(a[:, 0], b[:, 0])          # the samples, in the pairing's order
     a, b = a[np.lexsort(a.T[::-1])], b[np.lexsort(b.T[::-1])]
-    # The same point named from either side of a joint may sit a hair inside one segment (seed
-    # 2435: 4e-5 of a segment), and its height difference then moves by that times the slope.
+    # The same point named from either side of a joint may sit a hair inside one segment (4e-5
+    # of a segment in hypothesis's examples 2435 and 846), its height difference then a few
+    # micrometres off: twins, kept once above, and equal to that here.
     assert np.allclose(a[:, 1], b[:, 1], rtol=0, atol=1e-4)
-    assert np.allclose(a[:, 2:], b[:, 2:], rtol=0, atol=1e-6)
+    assert np.allclose(a[:, 2:], b[:, 2:], rtol=0, atol=2e-5)
 
 
 @settings(max_examples=150, deadline=None)
