@@ -18,10 +18,11 @@
 Untouched paths print first, in their source order, as source lines; the touched subpaths follow
 as rewritten paths reached by the writer's own travels. Work is done per block: between object
 markers (M486 / EXCLUDE_OBJECT / "; printing object"), so a cancelled object stays cancelled,
-and between tool changes, filament changes, pauses, flow factors and new frames (T<n>, M600,
-M601, M0, M1, M25, M125, M221, G92 X/Y/Z, M206, M218), so no path moves across one. An
-untouched path within reach of a path worked on in an earlier block is worked on too: it prints
-after that block whatever the order, and only a rewritten path can be lifted.
+and between tool changes, filament changes, pauses, flow factors and new frames (T<n>,
+ACTIVATE_EXTRUDER, SYNC_EXTRUDER_MOTION, M600, M601, M0, M1, M25, M125, M221, M200, G92 X/Y/Z,
+M206, M218, SET_GCODE_OFFSET), so no path moves across one. An untouched path within reach of a
+path worked on in an earlier block is worked on too: it prints after that block whatever the
+order, and only a rewritten path can be lifted.
 """
 from __future__ import annotations
 
@@ -47,11 +48,12 @@ DEFAULTS = {"enabled": True, "time_budget": 100, "seam_distance": 4.0,
 _OBJECT_MARK = re.compile(r"^\s*(M486\b|EXCLUDE_OBJECT_(START|END)\b|;\s*(printing object|stop printing object))",
                           re.I)
 # What a path must never be moved across: a tool change (it would print with the other tool;
-# Tx, Tc and T? are Prusa's MMU selects), a filament change or pause (M600, M601, M0, M1, M25,
-# M125), a flow factor (M221), a new frame (G92 with X, Y or Z; M206, M218 offsets). Line
-# numbers and checksums may come with them.
-_BARRIER_CODE = (r"[ \t]*(?:n-?\d+[ \t]*)?(?:t(?:\d|[xc?])|m(?:600|601|0|1|25|125|221|206|218)(?![\d.])"
-                 r"|g92(?![\d.])[^;\n]*[xyz])")
+# Tx, Tc and T? are Prusa's MMU selects, ACTIVATE_EXTRUDER and SYNC_EXTRUDER_MOTION Klipper's),
+# a filament change or pause (M600, M601, M0, M1, M25, M125), a flow factor or filament
+# diameter (M221, M200), a new frame (G92 with X, Y or Z; M206, M218, Klipper's
+# SET_GCODE_OFFSET). Line numbers and checksums may come with them.
+_BARRIER_CODE = (r"[ \t]*(?:n-?\d+[ \t]*)?(?:t(?:\d|[xc?])|m(?:600|601|0|1|25|125|221|200|206|218)(?![\d.])"
+                 r"|g92(?![\d.])[^;\n]*[xyz]|(?:activate_extruder|sync_extruder_motion|set_gcode_offset)\b)")
 _BARRIER = re.compile("^" + _BARRIER_CODE, re.I)
 # The same at any line start of a layer's lower-cased text, "\n" before it: one quick look.
 _BARRIER_IN = re.compile("\n" + _BARRIER_CODE)

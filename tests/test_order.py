@@ -1224,7 +1224,9 @@ def test_a_two_tool_file_keeps_every_extrusion_on_its_tool():
                                        ("M104 S200", False), ("M106 S255", False), ("M117 T1", False),
                                        ("M250", False), ("; T1", False), ("G1 X1 Y1 E1", False),
                                        ("G92 X0 Y0", True), ("G92 Z1.2", True), ("M218 T1 X25", True),
-                                       ("G92 E0", False), ("G92 E0 ; X", False), ("G920 X1", False)])
+                                       ("G92 E0", False), ("G92 E0 ; X", False), ("G920 X1", False),
+                                       ("ACTIVATE_EXTRUDER EXTRUDER=extruder1", True), ("M200 D1.75", True),
+                                       ("SET_GCODE_OFFSET Z=0.05", True), ("SET_FAN_SPEED FAN=aux", False)])
 def test_blocks_are_cut_at_barriers_and_only_there(line, cuts):
     """The quick look over the layer's text and the line-by-line match agree: a barrier cuts the
     layer there, a lookalike (M104, M117 T1, a comment) does not."""
