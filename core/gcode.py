@@ -46,6 +46,7 @@ class State:
     inch: bool = False
     role: str = ""
     fw_retracted: bool = False
+    plane_xy: bool = True   # arcs in XY (G17); G18/G19 put them in another plane
 
 
 @dataclass
@@ -227,22 +228,27 @@ class _Comments:
                     self.hints.setdefault("estimated_time", m.group(1).strip())
 
 
+# Arcs are followed in XY only: in another plane their lines are left alone.
+_PLANE_WARNING = "arc plane other than XY (G18/G19): layers after it pass through unmodified, until G17"
+
+
 class _Machine:
     """The machine state the per-line parser walks, one `step` per line."""
 
-    __slots__ = ("name", "x", "y", "z", "e", "et", "f", "rel", "relxyz", "inch", "fw",
+    __slots__ = ("name", "x", "y", "z", "e", "et", "f", "rel", "relxyz", "inch", "fw", "planexy",
                  "warned_g91", "warnings")
 
     def __init__(self, st: State, name: str) -> None:
         self.name = name
         self.x, self.y, self.z, self.e, self.et, self.f = st.x, st.y, st.z, st.e, st.e_total, st.f
         self.rel, self.relxyz, self.inch, self.fw = st.rel_e, st.rel_xyz, st.inch, st.fw_retracted
+        self.planexy = st.plane_xy
         self.warned_g91 = False
         self.warnings: list[str] = []
 
     def state(self, role: str) -> State:
         return State(self.x, self.y, self.z, self.e, self.et, self.f, self.rel, self.relxyz,
-                     self.inch, role, self.fw)
+                     self.inch, role, self.fw, self.planexy)
 
     def _set_xyz(self, words: dict, scale: float) -> None:
         if "X" in words:
@@ -313,6 +319,11 @@ class _Machine:
                 self.warnings.append(f"{self.name}:{i + 1}: inch units (G20): layers after it pass through unmodified")
             elif gnum == 21.0:
                 self.inch = False
+            elif gnum == 17.0:
+                self.planexy = True
+            elif gnum in (18.0, 19.0):
+                self.planexy = False
+                self.warnings.append(f"{self.name}:{i + 1}: {_PLANE_WARNING}")
             elif gnum == 28.0:
                 k = HOME
                 # Homing puts axes at their endstops: a position we can only know as "lost"
@@ -359,7 +370,7 @@ def _parse_lines(lines: list[str], crlf: bool, name: str, start: State | None) -
         f[i] = m.f
         rel_e[i] = m.rel
         role[i] = com.cur
-        unsafe[i] = m.relxyz or m.inch
+        unsafe[i] = m.relxyz or m.inch or not m.planexy
     return Program(name, lines, kind, xyz, de, e_file, f, has_e, has_z, rel_e, unsafe, role,
                    com.roles, first, m.state(com.roles[com.cur]), com.hints,
                    np.asarray(com.marks, np.int64), m.warnings, crlf)
@@ -377,7 +388,7 @@ def _parse_one(line: str, crlf: bool, name: str, start: State | None) -> Program
         com.take(0, line[semi:])
     k, he, hz, d = m.step(0, line if semi < 0 else line[:semi])
     num = np.array([m.x, m.y, m.z, d, m.e, m.f, st.x, st.y, st.z])
-    flags = np.array([he, hz, m.rel, m.relxyz or m.inch])
+    flags = np.array([he, hz, m.rel, m.relxyz or m.inch or not m.planexy])
     prog = Program(name, [line], np.array([k], np.int8), num[0:3].reshape(1, 3), num[3:4], num[4:5],
                    num[5:6], flags[0:1], flags[1:2], flags[2:3], flags[3:4],
                    np.array([com.cur], np.int16), com.roles, first, m.state(com.roles[com.cur]),
@@ -417,6 +428,7 @@ def _parse_bulk(lines: list[str], text: str, crlf: bool, name: str, start: State
     mv = move | arc
     setpos, home = g == 92, g == 28
     g90, g91, g20, g21 = g == 90, g == 91, g == 20, g == 21
+    g17, g18_19 = g == 17, (g == 18) | (g == 19)
     fw_r = (g == 10) & ~w["P"][0] & ~w["L"][0]
     fw_u = g == 11
     b, fp = sc.buf, sc.first_pos
@@ -426,6 +438,7 @@ def _parse_bulk(lines: list[str], text: str, crlf: bool, name: str, start: State
     ffill, accumulate = gcode_scan.ffill, gcode_scan.accumulate
     inch = ffill(n, g20 | g21, g20, st.inch)               # modes in force after each line
     relxyz = ffill(n, g90 | g91, g91, st.rel_xyz)
+    off_plane = ffill(n, g17 | g18_19, g18_19, not st.plane_xy)
     rel = ffill(n, g90 | g91 | m82 | m83, g91 | m83, st.rel_e)
     scale = np.where(inch, 25.4, 1.0)
     rel_mv, abs_mv = mv & relxyz, mv & ~relxyz
@@ -468,15 +481,16 @@ def _parse_bulk(lines: list[str], text: str, crlf: bool, name: str, start: State
 
     warnings = [(int(i), f"{name}:{i + 1}: inch units (G20): layers after it pass through unmodified")
                 for i in np.flatnonzero(g20)]
+    warnings += [(int(i), f"{name}:{i + 1}: {_PLANE_WARNING}") for i in np.flatnonzero(g18_19)]
     g91_at = np.flatnonzero(rel_mv)
     if len(g91_at):
         i = int(g91_at[0])
         warnings.append((i, f"{name}:{i + 1}: relative XYZ (G91) moves: layers with them pass through unmodified"))
     x, y, z = axes
     end = State(float(x[-1]), float(y[-1]), float(z[-1]), float(e_file[-1]), et, float(f[-1]),
-                bool(rel[-1]), bool(relxyz[-1]), bool(inch[-1]), com.roles[com.cur], fw)
+                bool(rel[-1]), bool(relxyz[-1]), bool(inch[-1]), com.roles[com.cur], fw, not bool(off_plane[-1]))
     return Program(name, lines, kind, np.column_stack(axes), de, e_file, f, has_e_word & (e_mv | setpos),
-                   mv & w["Z"][0], rel, relxyz | inch, role, com.roles, first, end, com.hints,
+                   mv & w["Z"][0], rel, relxyz | inch | off_plane, role, com.roles, first, end, com.hints,
                    np.asarray(com.marks, np.int64), [m for _, m in sorted(warnings)], crlf)
 
 

@@ -172,8 +172,10 @@ def process_program(program: Program, engine: Engine | None, reorder: bool = Tru
             out.extend(emit.layer_marker(float(lay.z[k]), float(lay.h[k]), program.crlf))
             a = at
         if k == 0 or not np.isfinite(lay.h[k]) or program.unsafe[a:b].any():
+            # Sent as the source has it: the printer ends where the source says (as live,
+            # core.stream), and the overlap memory of the layer below is gone.
             out.extend(program.lines[a:b])
-            below = None
+            state, below = emit.PrinterState(), None
         else:
             res, state, below = engine.layer(program, a, b, float(lay.z[k]), float(lay.h[k]), state,
                                              below, reorder)

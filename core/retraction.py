@@ -21,16 +21,20 @@ class RetractionLearner:
         self.fixed: Retraction | None = None
 
     def feed(self, lines: list[str]) -> None:
-        if self.fixed is None:
-            self.lines.extend(lines)
-            self.current = None
+        """One more layer. The settings are fixed here, at a layer's end, never at a call to
+        value(): a caller that asks on some layers only (live, a layer passed through is not
+        asked for) learns the same as one that asks on all."""
+        if self.fixed is not None:
+            return
+        self.lines.extend(lines)
+        seen = parse(self.lines)
+        self.current = infer(seen)
+        if int((seen.de < -1e-6).sum()) >= ENOUGH or len(self.lines) > MAX_LINES:
+            self.fixed, self.lines = self.current, []
 
     def value(self) -> Retraction:
         if self.fixed is not None:
             return self.fixed
         if self.current is None:
-            seen = parse(self.lines)
-            self.current = infer(seen)
-            if int((seen.de < -1e-6).sum()) >= ENOUGH or len(self.lines) > MAX_LINES:
-                self.fixed, self.lines = self.current, []
+            self.current = infer(parse(self.lines))
         return self.current

@@ -198,7 +198,7 @@ class StreamEngine:
         if layer.z is None or not np.isfinite(layer.h) or layer.h <= 0:
             return "no layer height"
         if prog.unsafe.any():
-            return "relative or inch moves"
+            return "relative, inch or off-plane moves"
         return None
 
     # ---- placement ------------------------------------------------------------------------------

@@ -41,6 +41,18 @@ def test_relative_xyz_block_is_unsafe_and_tracked():
     assert any("G91" in w and "r.gcode:4" in w for w in p.warnings)
 
 
+def test_an_arc_plane_other_than_xy_is_unsafe_until_g17():
+    """Arcs are followed in XY: after G18 or G19 nothing may be rewritten until G17, in both
+    parsers and across a stream's lines (the state carries the plane)."""
+    text = "G1 X0 Y0\nG18\nG2 X10 Z0 I5 K0 E1\nG1 X1 E1\nG17\nG1 X2 E1\n"
+    for p in (gcode.parse(text, name="p.gcode"), gcode._parse_reference(text, name="p.gcode")):
+        assert p.unsafe.tolist()[:6] == [False, True, True, True, False, False]
+        assert any("G18" in w and "p.gcode:2" in w for w in p.warnings)
+    st = gcode.parse("G19\n").end
+    assert not st.plane_xy and gcode.parse("G1 X1 E1\n", start=st).unsafe[0]
+    assert not gcode.parse("G17\nG1 X1 E1\n", start=st).unsafe[1]
+
+
 def test_arcs_and_firmware_retraction_kinds():
     p = gcode.parse("G1 X0 Y0\nG2 X10 Y0 I5 J0 E1\nG10\nG11\n")
     assert p.kind[1] == gcode.ARC and p.kind[2] == gcode.FW_RETRACT and p.kind[3] == gcode.FW_UNRETRACT

@@ -154,7 +154,7 @@ COMMENTS = [";TYPE:Perimeter", "; TYPE:Skirt/Brim", ";TYPE:External perimeter", 
             "; some_key = text", ";WIDTH:0.45", ";", "; TYPE:"]
 FIXED = ["G90", "G91", "M82", "M83", "M820", "M83.1", "G20", "G21", "G10", "G10 P1 R200", "G10 L2",
          "G11", "G28", "G28 X", "G28 X0 Y0", "G28 Z", "M104 S200", "T0", "START_PRINT BED=60",
-         "G4 P100", "G1 X1.2.3 Y4", "G1 X- Y2", "G1 X1e3", "G01 X5", "G1.0 Y3", "G1.5 X1",
+         "G4 P100", "G17", "G18", "G19", "G18.1", "G1 X1.2.3 Y4", "G1 X- Y2", "G1 X1e3", "G01 X5", "G1.0 Y3", "G1.5 X1",
          "G", "GX1", "g1 x7 e.2", "M117 G1 X99", "", "   ", "\t", "G1 X1 X2 E1 E3", "G X1 G1"]
 WRAPPED = ["N12 G1 X1 E.5*34", "n5 g1 x2", "G1 (move) X3", "N7 M83*1"]
 

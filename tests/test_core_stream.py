@@ -80,6 +80,27 @@ def test_a_wipe_tower_without_comments_is_refused_offline_and_passed_through_liv
     assert "does not match" in eng.status()["placement_error"]
 
 
+def test_layers_in_another_arc_plane_pass_through_offline_and_live(tmp_path):
+    """Between G18 and G17 the layers are not rewritten (arcs are followed in XY only); before
+    and after they are, offline and live alike."""
+    lines = [l for l in strip_comments((G / "wedge10_h0.6_prusa_rel.gcode").read_text()).split("\n") if l]
+    from sublayer.core import gcode, layers
+    lay = layers.split(gcode.parse(lines))
+    k0, k1 = 5, 7                  # layers 3-4 and 7-8 are rewritten, 5-6 would be too
+    g18, g17 = int(lay.start[k0]), int(lay.start[k1])
+    text_lines = lines[:g18] + ["G18"] + lines[g18:g17] + ["G17"] + lines[g17:]
+    src = tmp_path / "in.gcode"
+    src.write_text("\n".join(text_lines) + "\n")
+    out = tmp_path / "out.gcode"
+    pipeline.process_file(str(src), str(M / "wedge10.stl"), str(out), transform="none")
+    got = commands(out.read_text())
+    a, b = got.index("G18"), got.index("G17")
+    assert got[a:b] == text_lines[g18:g17 + 1]          # untouched between the two
+    assert got[:a] != text_lines[:g18] and got[b:] != text_lines[g17 + 1:]
+    mesh, _ = mesh_mod.load_mesh(M / "wedge10.stl")
+    assert stream_through(stream.make_engine(mesh, "none", defaults()), text_lines) == got
+
+
 def test_auto_registration_finds_a_shifted_mesh(tmp_path):
     text = strip_comments((G / "dome_h0.6_prusa_rel.gcode").read_text())
     mesh, _ = mesh_mod.load_mesh(M / "dome.stl")
@@ -186,3 +207,23 @@ def test_a_live_print_placed_from_the_file_is_anti_aliased_from_its_second_layer
     # a G-code the mesh does not belong to: one line naming the file
     with pytest.raises(Exception, match="wedge10"):
         pipeline.find_placement(str(G / "wedge10_h0.6_prusa_rel.gcode"), str(M / "dome.stl"))
+
+
+def test_the_retraction_learnt_does_not_depend_on_when_it_is_asked_for():
+    """Live, a layer passed through is fed to the learner but not asked about: the settings
+    learnt must be those of a caller that asks after every layer (offline)."""
+    from sublayer.core import gcode, layers
+    from sublayer.core.retraction import RetractionLearner
+    program = gcode.parse((G / "wedge10_h0.6_prusa_zhop.gcode").read_text())
+    lay = layers.split(program)
+    every, some = RetractionLearner(), RetractionLearner()
+    got_every, got_some = [], []
+    for k in range(len(lay)):
+        chunk = program.lines[int(lay.start[k]):int(lay.stop[k])]
+        every.feed(chunk)
+        some.feed(chunk)
+        got_every.append(every.value())
+        if k % 3 == 2:
+            got_some.append((k, some.value()))
+    assert all(v == got_every[k] for k, v in got_some)
+    assert every.value() == some.value()
