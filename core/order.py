@@ -335,48 +335,50 @@ def _with_later_neighbours(ps: PathSet, paths_in: list, r: float) -> np.ndarray:
     lone = (ps.off[1:] - ps.off[:-1]) == 1                  # a path of one vertex
     pts = np.concatenate([pts, ps.xyz[ps.off[:-1][lone], :2]])
     path = np.concatenate([path_of_v[seg][k], lone.nonzero()[0]])
-    done = np.zeros(len(ps), bool)
+    done = np.zeros(0, np.int64)
     for pin in paths_in:
-        later = np.zeros(len(ps), bool)
-        later[pin[~touch[pin]]] = True
-        q = later[path]
-        if done.any() and q.any():
-            b = done[path]
-            qi, _ = PointGrid(pts[b], np.ones(int(b.sum())), r + step).pairs(pts[q], r + step)
-            touch[path[q][qi]] = True
-        done[pin[touch[pin]]] = True
+        touch[_near_points(pts, path, len(ps), done, pin[~touch[pin]], r + step)] = True
+        done = np.concatenate([done, pin[touch[pin]]])
     return touch
 
 
 def _near_paths(ps: PathSet, touched: np.ndarray, others: np.ndarray, r: float) -> np.ndarray:
     """The paths among `others` with a vertex within r of a vertex of `touched`: the only
     untouched neighbours the graph needs."""
+    return _near_points(ps.xyz[:, :2], path_of_vertex(ps.off), len(ps), touched, others, r)
+
+
+def _near_points(xy: np.ndarray, path: np.ndarray, n_paths: int, touched: np.ndarray, others: np.ndarray,
+                 r: float) -> np.ndarray:
+    """The paths among `others` with a point within r of a point of `touched` (xy: points, path:
+    the path of each)."""
     if len(others) == 0 or len(touched) == 0:
         return np.zeros(0, np.int64)
-    path_of_v = path_of_vertex(ps.off)
-    is_t = np.zeros(len(ps), bool)
+    is_t = np.zeros(n_paths, bool)
     is_t[touched] = True
-    is_o = np.zeros(len(ps), bool)
+    is_o = np.zeros(n_paths, bool)
     is_o[others] = True
-    tv = is_t[path_of_v]
-    ov = is_o[path_of_v].nonzero()[0]
-    txy, oxy = ps.xyz[tv, :2], ps.xyz[ov, :2]
-    hit = np.zeros(len(ps), bool)
-    # A vertex sharing a cell r/sqrt(2) wide with a touched one is within r of it: most near
-    # paths are told so, and only the others' vertices are paired.
+    tv = is_t[path]
+    ov = is_o[path].nonzero()[0]
+    if not tv.any() or len(ov) == 0:
+        return np.zeros(0, np.int64)
+    txy, oxy = xy[tv], xy[ov]
+    hit = np.zeros(n_paths, bool)
+    # A point sharing a cell r/sqrt(2) wide with a touched one is within r of it: most near
+    # paths are told so, and only the others' points are paired.
     c = r / math.sqrt(2) * (1 - 1e-9)
     lo = txy.min(axis=0)
     tc = np.floor((txy - lo) / c).astype(np.int64)
     oc = np.floor((oxy - lo) / c).astype(np.int64)
-    w = int(max(tc[:, 1].max(), oc[:, 1].max() if len(oc) else 0)) + 2
+    w = int(max(tc[:, 1].max(), oc[:, 1].max())) + 2
     tk, ok = (tc[:, 0] + 1) * w + tc[:, 1] + 1, (oc[:, 0] + 1) * w + oc[:, 1] + 1
     tk = np.sort(tk)
     j = np.minimum(tk.searchsorted(ok), len(tk) - 1)
-    hit[path_of_v[ov[(tk[j] == ok) & (oc >= -1).all(axis=1)]]] = True
-    rest = ov[~hit[path_of_v[ov]]]
+    hit[path[ov[(tk[j] == ok) & (oc >= -1).all(axis=1)]]] = True
+    rest = ov[~hit[path[ov]]]
     if len(rest):
-        qi, _ = PointGrid(txy, np.ones(len(txy)), r).pairs(ps.xyz[rest, :2], r)
-        hit[path_of_v[rest[qi]]] = True
+        qi, _ = PointGrid(txy, np.ones(len(txy)), r).pairs(xy[rest], r)
+        hit[path[rest[qi]]] = True
     return hit.nonzero()[0]
 
 
