@@ -114,6 +114,7 @@ class _Writer:
         self.st = PrinterState(state.z, state.e, state.f)
         self.line = a - 1
         self.xy: tuple | None = None
+        self._rows: dict = {}
 
         # Raised beads, each tagged with the plan position of its path: a travel clears only what
         # is printed before it.
@@ -123,42 +124,55 @@ class _Writer:
                 pos_of_path[it[1]] = min(pos_of_path[it[1]], k)
         self.beads = travel_mod.Beads.from_paths(pset, pos_of_path, params)
         self.fold, self.dead = plan_travels.source_travels(program, plan, pset)
-        self.travel_need, self.planned = plan_travels.lifts(program, plan, pset, self.beads, self.dead)
+        self.travel_need, self.planned = plan_travels.lifts(program, plan, pset, self.beads, self.dead, a)
         # Every path the plan prints, formatted at once.
         self.text_of = MoveText(pset.xyz, pset.e, pset.f, pset.off, _distinct_paths(plan.items))
 
     # -- the source's state, and the printer's against it --
 
+    def _src(self, i: int) -> tuple:
+        """(x, y, z, e, f, rel_e) of the source after line i, as Python values (asked for a few
+        times per item: a numpy scalar per field costs more than the rest of the item)."""
+        if i < 0:
+            st = self.program.start
+            return st.x, st.y, st.z, st.e, st.f, st.rel_e
+        row = self._rows.get(i)
+        if row is None:
+            p = self.program
+            x, y, z = p.xyz[i].tolist()
+            row = self._rows[i] = (x, y, z, float(p.e_file[i]), float(p.f[i]), bool(p.rel_e[i]))
+        return row
+
     def src_z(self, i: int) -> float:
-        return float(self.program.xyz[i, 2]) if i >= 0 else self.program.start.z
+        return self._src(i)[2]
 
     def src_e(self, i: int) -> float:
-        return float(self.program.e_file[i]) if i >= 0 else self.program.start.e
+        return self._src(i)[3]
 
     def src_f(self, i: int) -> float:
-        return float(self.program.f[i]) if i >= 0 else self.program.start.f
+        return self._src(i)[4]
 
     def src_xy(self, i: int) -> tuple[float, float]:
-        p = self.program
-        return (float(p.xyz[i, 0]), float(p.xyz[i, 1])) if i >= 0 else (p.start.x, p.start.y)
+        return self._src(i)[:2]
 
     def rel_at(self, i: int) -> bool:
-        return bool(self.program.rel_e[i]) if i >= 0 else self.program.start.rel_e
+        return self._src(i)[5]
 
     def printer(self) -> tuple[float, float, float, tuple]:
-        c, st = self.line, self.st
-        return (self.src_z(c) if st.z is None else st.z, self.src_e(c) if st.e is None else st.e,
-                self.src_f(c) if st.f is None else st.f, self.src_xy(c) if self.xy is None else self.xy)
+        st = self.st
+        x, y, z, e, f, _ = self._src(self.line)
+        return (z if st.z is None else st.z, e if st.e is None else st.e,
+                f if st.f is None else st.f, (x, y) if self.xy is None else self.xy)
 
     def settle(self, j: int, z: float, e: float, f: float, xy: tuple) -> None:
         """Express the printer's state relative to the source after line j."""
         st = self.st
         self.line = j
-        st.z = None if abs(z - self.src_z(j)) < 5e-4 else z
-        st.e = None if self.rel_at(j) or abs(e - self.src_e(j)) < 5e-6 else e
-        st.f = None if abs(f - self.src_f(j)) < 0.05 else f
-        sxy = self.src_xy(j)
-        self.xy = None if abs(xy[0] - sxy[0]) < 5e-4 and abs(xy[1] - sxy[1]) < 5e-4 else xy
+        sx, sy, sz, se, sf, rel = self._src(j)
+        st.z = None if abs(z - sz) < 5e-4 else z
+        st.e = None if rel or abs(e - se) < 5e-6 else e
+        st.f = None if abs(f - sf) < 0.05 else f
+        self.xy = None if abs(xy[0] - sx) < 5e-4 and abs(xy[1] - sy) < 5e-4 else xy
 
     def realign(self, t: int) -> None:
         """Lines (line, t) were left out: the printer did not follow them."""
@@ -178,7 +192,9 @@ class _Writer:
         hit = self.planned.get(key)
         if hit is not None and abs(hit[0][0] - xy[0]) < 1e-9 and abs(hit[0][1] - xy[1]) < 1e-9:
             return hit[1]
-        return self.beads.need(np.array([xy]), np.array([to]), pos)[0]
+        if self.beads.grid is None:
+            return -np.inf                  # no raised bead on the layer
+        return float(self.beads.need(np.array([xy]), np.array([to]), pos)[0])
 
     def go_to(self, xyz_to: tuple, pos: int) -> None:
         """The writer's own travel from where the printer is to xyz_to."""
@@ -218,7 +234,7 @@ class _Writer:
                 if self.xy is not None:
                     # Off the source's track: an arc is relative to where the source thinks
                     # the head is.
-                    self.go_to(tuple(program.start_xyz[i]), pos)
+                    self.go_to(tuple(program.start_xyz[i].tolist()), pos)
                 self.xy = None
             elif k == SETPOS:
                 if program.has_e[i]:
@@ -240,7 +256,7 @@ class _Writer:
         if self.xy is not None and moved and (extruding or not names_xy(line)):
             # The printer is off the source's track (a path was moved away): get back before
             # anything that moves relative to where the source thinks it is.
-            self.go_to(tuple(program.start_xyz[i]), pos)
+            self.go_to(tuple(program.start_xyz[i].tolist()), pos)
         z_before = program.start_xyz[i, 2]
         z_after = program.xyz[i, 2]
         need = self.travel_need.get(i)
@@ -304,26 +320,26 @@ class _Writer:
         """Path p of the PathSet, from its first vertex on; reordered: the writer travels there."""
         pset = self.pset
         sl = pset.path(p)
-        xyz = pset.xyz[sl]
-        if len(xyz) == 0:
+        if sl.stop <= sl.start:
             return
         if not reordered:
             self.realign(int(pset.line_start[p]))
         z0, e0, f0, xy0 = self.printer()
-        if abs(xy0[0] - xyz[0, 0]) > 5e-4 or abs(xy0[1] - xyz[0, 1]) > 5e-4:
-            self.go_to(tuple(xyz[0]), pos)
+        head = pset.xyz[sl.start].tolist()
+        if abs(xy0[0] - head[0]) > 5e-4 or abs(xy0[1] - head[1]) > 5e-4:
+            self.go_to(tuple(head), pos)
             z0, e0, f0, xy0 = self.printer()
-        elif abs(xyz[0, 2] - z0) > 5e-4:
-            self.emit(f"G1 Z{fmt(xyz[0, 2], 3)}")
+        elif abs(head[2] - z0) > 5e-4:
+            self.emit(f"G1 Z{fmt(head[2], 3)}")
         rel = self.rel_at(self.line)
         e_words = None if rel else e0 + np.cumsum(pset.e[sl][1:])
         # (A move with E is never one of the writer's Z-only moves: no need for emit's test.)
         moves = self.text_of.lines(p, f0, e_words)
         self.out.extend([t + "\r" for t in moves] if self.crlf else moves)
         e_end = e0 if rel or not len(e_words) else float(e_words[-1])
-        f_end = float(pset.f[sl][-1]) if len(xyz) > 1 else f0
-        self.settle(self.line if reordered else int(pset.line_stop[p]) - 1, float(xyz[-1, 2]), e_end, f_end,
-                    (float(xyz[-1, 0]), float(xyz[-1, 1])))
+        f_end = float(pset.f[sl.stop - 1]) if sl.stop - sl.start > 1 else f0
+        tx, ty, tz = pset.xyz[sl.stop - 1].tolist()
+        self.settle(self.line if reordered else int(pset.line_stop[p]) - 1, tz, e_end, f_end, (tx, ty))
 
     def finish(self, a: int, b: int) -> None:
         """Leave the printer as the source expects it after line b - 1."""
@@ -332,7 +348,7 @@ class _Writer:
         if self.xy is not None and b > a and not _next_is_full_travel(program, b):
             # Never leave the printer off the source's track for a next line that moves from
             # where the source left it.
-            self.go_to(tuple(program.xyz[b - 1]), self.n_items)
+            self.go_to(tuple(program.xyz[b - 1].tolist()), self.n_items)
         # Upward only: never push a nozzle that sits on a raised bead end down into it.
         if st.z is not None and st.z < self.layer_z - 5e-4:
             self.emit(f"G1 Z{fmt(program.xyz[b - 1, 2] if b > a else self.layer_z, 3)}")

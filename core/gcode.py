@@ -581,12 +581,16 @@ class MoveText:
         self.sf = fmt_array(self.fq, 1)
         self.f_words = [" F" + w if c else "" for w, c in zip(self.sf, f_changed.tolist())]
         self._se: list[str] | None = None
+        self._at = self._off = self._fq = None
 
     def lines(self, k: int, prev_f: float, e_words: np.ndarray | None = None) -> list[str]:
         """The moves of polyline k, from its first vertex on (with the printer's feed prev_f
         before them). E words: the polyline's own (relative E), or e_words, one per move."""
-        i0 = int(self.at[k]) + 1
-        i1 = i0 + int(self.off[k + 1] - self.off[k]) - 1
+        if self._at is None:
+            # (Python ints and floats: a numpy scalar per lookup costs more than a short path.)
+            self._at, self._off, self._fq = self.at.tolist(), self.off.tolist(), self.fq.tolist()
+        i0 = self._at[k] + 1
+        i1 = i0 + self._off[k + 1] - self._off[k] - 1
         if i1 <= i0:
             return []
         if e_words is None:
@@ -597,7 +601,7 @@ class MoveText:
             se = fmt_array(e_words, 5)
         out = [h + e + fw for h, e, fw in zip(self.heads[i0:i1], se, self.f_words[i0:i1])]
         # The first move's F word is decided by the printer's feed, not the vertex before.
-        fw = " F" + self.sf[i0] if self.fq[i0] != round(prev_f, 1) else ""
+        fw = " F" + self.sf[i0] if self._fq[i0] != round(prev_f, 1) else ""
         out[0] = self.heads[i0] + se[0] + fw
         return out
 

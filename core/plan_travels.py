@@ -114,7 +114,7 @@ def source_travels(program: Program, plan: Plan, pset: PathSet) -> tuple[dict[in
     return fold, dead
 
 
-def lifts(program: Program, plan: Plan, pset: PathSet, beads: Beads, dead: set) -> tuple[dict, dict]:
+def lifts(program: Program, plan: Plan, pset: PathSet, beads: Beads, dead: set, a: int) -> tuple[dict, dict]:
     """Lift heights (Beads.need) for the layer's travels, in one query. Returns
     - source: {line: need} for every source travel of the plan's spans, from its own start
       (where the printer is when it follows the source);
@@ -123,7 +123,7 @@ def lifts(program: Program, plan: Plan, pset: PathSet, beads: Beads, dead: set) 
       from where the item before it left the printer. key is (item position, end XY) for a
       writer's travel and ("src", line) for a source travel that starts off the source's
       track. The writer uses an entry only if the printer is at its start (any other travel is
-      asked for on its own)."""
+      asked for on its own). The layer's lines begin at a."""
     if beads.grid is None:
         return {}, {}
     src_idx = [(np.arange(it[1], it[2]), k) for k, it in enumerate(plan.items) if it[0] == "src"]
@@ -133,7 +133,7 @@ def lifts(program: Program, plan: Plan, pset: PathSet, beads: Beads, dead: set) 
         pos = np.concatenate([np.full(len(x), k) for x, k in src_idx])
         sel = (program.kind[cand] == MOVE) & (program.de[cand] <= 1e-9) & program.moved_xy[cand]
         tr, tr_pos = cand[sel], pos[sel]
-    keys, starts, ends, before = _writer_travels(program, plan, pset, dead)
+    keys, starts, ends, before = _writer_travels(program, plan, pset, dead, a)
     n = len(tr)
     if n + len(keys) == 0:
         return {}, {}
@@ -148,43 +148,46 @@ def lifts(program: Program, plan: Plan, pset: PathSet, beads: Beads, dead: set) 
     return source, planned
 
 
-def _writer_travels(program: Program, plan: Plan, pset: PathSet, dead: set) -> tuple[list, list, list, list]:
+def _writer_travels(program: Program, plan: Plan, pset: PathSet, dead: set, a: int) -> tuple[list, list, list, list]:
     """The writer's own travels (see lifts): key, start XY, end XY and plan position of each."""
     kind, moved_xy, lines = program.kind, program.moved_xy, program.lines
-    here = None
+    # The writer starts where the source is before the layer.
+    here = tuple(program.xyz[a - 1, :2].tolist()) if a > 0 else (program.start.x, program.start.y)
     keys, starts, ends, before = [], [], [], []
     for k, it in enumerate(plan.items):
         if it[0] == "src":
             kd = kind[it[1]:it[2]]
             mv = ((kd == MOVE) | (kd == ARC)).nonzero()[0] + it[1]
+            mv = mv[moved_xy[mv]]           # (E and F moves leave XY where it is)
             prev = plan.items[k - 1] if k else None
             # After a reordered path, or lines left out, the printer may be off the source's track.
-            off_track = prev is not None and ((prev[0] == "path" and prev[2]) or (prev[0] == "src" and prev[2] != it[1]))
-            if off_track and here is not None:
+            off_track = it[1] != a if prev is None else \
+                ((prev[0] == "path" and prev[2]) or (prev[0] == "src" and prev[2] != it[1]))
+            if off_track:
                 # (A dead travel leaves the printer where it is.)
-                first = _first_live(mv[moved_xy[mv]], dead)
+                first = _first_live(mv, dead)
                 if first is not None:
                     if kind[first] == MOVE and program.de[first] <= 1e-9 and names_xy(lines[first]):
                         keys.append(("src", first))
-                        ends.append(tuple(program.xyz[first, :2]))
+                        ends.append(tuple(program.xyz[first, :2].tolist()))
                     else:
-                        keys.append((k, tuple(program.start_xyz[first, :2])))
+                        keys.append((k, tuple(program.start_xyz[first, :2].tolist())))
                         ends.append(keys[-1][1])
                     starts.append(here)
                     before.append(k)
             last = _first_live(mv[::-1], dead)
             if last is not None:
-                here = tuple(program.xyz[last, :2])
+                here = tuple(program.xyz[last, :2].tolist())
         else:
             sl = pset.path(it[1])
             if sl.stop > sl.start:
-                if it[2] and here is not None:
-                    to = tuple(pset.xyz[sl.start, :2])
+                if it[2]:
+                    to = tuple(pset.xyz[sl.start, :2].tolist())
                     keys.append((k, to))
                     starts.append(here)
                     ends.append(to)
                     before.append(k)
-                here = tuple(pset.xyz[sl.stop - 1, :2])
+                here = tuple(pset.xyz[sl.stop - 1, :2].tolist())
     return keys, starts, ends, before
 
 

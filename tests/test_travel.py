@@ -332,29 +332,35 @@ def test_any_plan_prints_the_sources_extrusions_and_ends_where_the_source_does(s
     assert abs(out.e_file[-1] - prog.e_file[-1] - (extra if rel else 0.0)) < 1e-4
 
 
-def test_a_layers_lifts_in_one_query_are_each_travels_own():
-    """plan_travels.lifts asks Beads.need once for every travel of an ordered layer (the
-    source's and the writer's): each answer must be what that travel alone gets."""
+def _ordered_writers(name: str, mesh_name: str):
+    """For each touched layer of a fixture, ordered as `sublayer process` orders it: the
+    program, the layer's lines [a, b), its plan and the writer made for it (not yet run)."""
     from pathlib import Path
     from sublayer.core import antialias, emit, layers, mesh, order, pipeline
     from sublayer.core.config import defaults
     root = Path(__file__).resolve().parent.parent / "fixtures"
-    prog = parse((root / "gcode/roof_h0.6_prusa_rel.gcode").read_text())
+    prog = parse((root / "gcode" / name).read_text())
     cfg = defaults()
     lay = layers.split(prog)
     params = pipeline.params_for(prog, cfg)
-    m, _ = mesh.load_mesh(str(root / "meshes/roof.stl"))
-    placed = pipeline.place_for(prog, lay, m, "none", params, "roof")
+    m, _ = mesh.load_mesh(str(root / "meshes" / f"{mesh_name}.stl"))
+    placed = pipeline.place_for(prog, lay, m, "none", params, name)
     engine = pipeline.make_engine(placed.vertices, placed.faces, params, cfg)
-    checked = {"source": 0, "planned": 0}
-    lifted = set()
     for k in range(1, len(lay)):
         a, b = int(lay.start[k]), int(lay.stop[k])
         ps = antialias.displace(prog, a, b, float(lay.z[k]), float(lay.h[k]), engine.caster, params)
         if not ps.touched.any():
             continue
         plan, _ = order.order_layer(prog, a, b, ps, params, cfg["order"])
-        w = emit._Writer(prog, a, ps, plan, params, emit.PrinterState())
+        yield prog, a, b, plan, emit._Writer(prog, a, ps, plan, params, emit.PrinterState())
+
+
+def test_a_layers_lifts_in_one_query_are_each_travels_own():
+    """plan_travels.lifts asks Beads.need once for every travel of an ordered layer (the
+    source's and the writer's): each answer must be what that travel alone gets."""
+    checked = {"source": 0, "planned": 0}
+    lifted = set()
+    for prog, a, b, plan, w in _ordered_writers("roof_h0.6_prusa_rel.gcode", "roof"):
         item_of_line = {i: pos for pos, it in enumerate(plan.items) if it[0] == "src" for i in range(it[1], it[2])}
 
         def alone(start, end, before):
@@ -370,3 +376,27 @@ def test_a_layers_lifts_in_one_query_are_each_travels_own():
     # The roof's ordered layers have travels of both kinds, and writer's travels with a bead in
     # reach and without.
     assert checked["source"] > 0 and checked["planned"] > 0 and lifted == {True, False}
+
+
+def test_every_travel_the_writer_makes_was_asked_in_the_layers_one_query():
+    """plan_travels.lifts plans every travel the writer will make, from where the printer will
+    be: none is asked for on its own (a query per travel is what the one query saves). Spans
+    that start after left-out lines, or end on a left-out travel or an E/F-only move, are where
+    a plan went wrong before."""
+    asked = {"planned": 0, "alone": 0}
+    for name, mesh_name in (("roof_h0.6_prusa_rel.gcode", "roof"), ("wedge10_h0.6_prusa_zhop.gcode", "wedge10"),
+                            ("wedge10_h0.6_cura_abs.gcode", "wedge10"), ("dome_h0.2_prusa_rel.gcode", "dome")):
+        for prog, a, b, plan, w in _ordered_writers(name, mesh_name):
+            if w.beads.grid is None:
+                continue
+            count = w.beads.need
+
+            def alone(*args, _count=count, **kw):
+                asked["alone"] += 1
+                return _count(*args, **kw)
+            w.beads.need = alone
+            asked["planned"] += len(w.planned)
+            for pos, item in enumerate(plan.items):
+                (w.source if item[0] == "src" else w.path)(pos, item[1], item[2])
+            w.finish(a, b)
+    assert asked["planned"] > 50 and asked["alone"] == 0, asked
