@@ -157,8 +157,9 @@ def _settle(program: Program, items: list, paths: PathSet, params: Params, tol: 
 
     The pairs are taken with the reach of the largest rise any lift could make (beads never go
     above `top`, tips never below where they are), so they are every pair that can ever plough
-    and the result needs no replay to verify: returns the samples still ploughing (a source
-    line's tip, or a vertex already at the top), or None when the iterations ran out."""
+    and the result needs no replay to verify: returns the pieces' samples still ploughing (a
+    vertex already at the top: source lines' tips are not replayed), or None when the
+    iterations ran out."""
     p0, p1, ext, trav, vtx = layer_moves(program, items, paths)
     mine = vtx >= 0
     # Far source lines are left out of the pairing only on big layers: on a small one most rows
@@ -167,9 +168,10 @@ def _settle(program: Program, items: list, paths: PathSet, params: Params, tol: 
     ext = ext & ~far
     if not (ext & mine).any():
         return 0
-    # Tips printed before the first piece have only source lines before them (flat, at the
-    # layer's Z): they never plough, whatever is lifted.
-    query = np.arange(len(vtx)) >= int(np.argmax(mine))
+    # Only the pieces' tips are replayed: a source line's tip never moves, so its pairs lift
+    # nothing (what it ploughs is the checker's to count), and they were a third of the
+    # samples. (Tips printed before the first piece never plough anyway.)
+    query = mine
     zq = np.minimum(p0[ext & query, 2], p1[ext & query, 2])
     rise = max(0.0, min(max(top, float(np.maximum(p0[ext, 2], p1[ext, 2]).max())) - float(zq.min()), 2.0))
     lin: list = []
@@ -253,8 +255,9 @@ def lift_ploughs(program: Program, items: list, paths: PathSet, params: Params, 
                  rounds: int = 24) -> dict:
     """Raise, in place, the vertices of `paths` whose segments would plough an earlier bead by
     more than `tol` when the layer prints as `items` say. Returns lifted (vertices raised),
-    lift_max (mm), lift_rounds and ploughs_left (samples the lift could not fix: a source line
-    ploughing a reordered piece)."""
+    lift_max (mm), lift_rounds and ploughs_left (the pieces' samples the lift could not fix:
+    held at the slab's top; a source line that ploughs a reordered piece cannot be lifted, and
+    is left to the checker's count of the output)."""
     out = {"lifted": 0, "lift_max": 0.0, "lift_rounds": 0, "ploughs_left": 0}
     if len(paths.xyz) == 0:
         return out
@@ -279,7 +282,7 @@ def lift_ploughs(program: Program, items: list, paths: PathSet, params: Params, 
         far = ~near_rows(p0, p1, mine, reach)
         ext, trav = ext & ~far, trav | (far & ext)
         res = check_moves(p0, p1, ext, trav, params.w, params.tau, params.alpha_deg, tol - _MARGIN, detail=True,
-                          drags=False)
+                          drags=False, query=vtx >= 0)
         pairs = res.get("ploughs_pairs", [])
         out["lift_rounds"] = r + 1
         if not pairs:

@@ -476,6 +476,27 @@ def test_the_lift_raises_a_piece_that_would_plough_and_nothing_else():
     assert second.min() >= z_first.max() - 0.02 - 1e-9 and second.max() <= z_first.max()
 
 
+def test_the_lift_leaves_what_a_source_line_ploughs_to_the_checker():
+    # A raised line printed first, then a flat source line beside it: the source line's tip
+    # ploughs the raised bead. Only a rewritten path can be lifted, so nothing moves, and the
+    # lift neither replays nor counts source tips (ploughs_left is the pieces' own); the
+    # checker's replay of the output still finds the plough.
+    text = gcode_layer([np.array([[0.0, 0.0], [10.0, 0.0]]), np.array([[10.0, 0.8], [0.0, 0.8]])])
+    field = lambda x, y: np.where(y < 0.4, 0.25, 0.0)
+    program, (a, b), ps, plan, _, _ = run_layer(text, field, reorder=False)
+    assert ps.touched.tolist() == [True, False]
+    assert plan.items == [("path", 0, False), ("src", 12, 17)]
+    items = [("path", 0, True), ("src", 12, 17)]
+    paths = antialias.PathSet(ps.z, ps.h, ps.line_start, ps.line_stop, ps.off, ps.xyz.copy(), ps.delta.copy(),
+                              ps.e, ps.f, ps.touched, ps.role, {})
+    params = Params()
+    got = lift.lift_ploughs(program, items, paths, params, 0.02)
+    assert got["lifted"] == 0 and got["ploughs_left"] == 0 and np.array_equal(paths.xyz, ps.xyz)
+    res = interference.check_moves(*lift.layer_moves(program, items, paths)[:4], params.w, params.tau,
+                                   params.alpha_deg, 0.02)
+    assert res["ploughs"] > 0
+
+
 def test_the_order_does_not_depend_on_the_clock(processed):
     # The search is bounded by expansions: a frozen clock and the real one give the same plan
     # (the live daemon and `sublayer process` must write the same lines).
