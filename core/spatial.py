@@ -84,9 +84,18 @@ class PointGrid:
         elif self._ck is None:
             raise ValueError("PointGrid: a bound needs a grid made with ranks")
         else:
+            # The bound is looked up only in cells with points in them: a ranked grid holds
+            # sparse points (the raised beads a layer's travels ask about), most cells empty.
+            at = ok.nonzero()[0]
+            full = (self.starts[key + 1] > lo).nonzero()[0]
+            at, key, lo = at[full], key[full], lo[full]
+            qa = at % len(q)
             b = np.minimum(np.maximum(np.asarray(bound, np.int64), 0), self._n_rank)
-            b = np.tile(b, 9)[ok]
-            cnt = self._ck.searchsorted(key * (self._n_rank + 1) + b) - lo
+            cnt = self._ck.searchsorted(key * (self._n_rank + 1) + b[qa]) - lo
+            total = int(cnt.sum())
+            if total == 0:
+                return np.zeros(0, np.int64), np.zeros(0, np.int64)
+            return qa.repeat(cnt), self.order[ranges(lo, cnt)]
         total = int(cnt.sum())
         if total == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
