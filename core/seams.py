@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import time
 from bisect import bisect_left, insort
+from heapq import heapify, heappop, heappush
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Callable, NamedTuple
@@ -529,8 +530,44 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
             undo()
         return result
 
+    def in_turn() -> tuple[float, list]:
+        """The nodes forward in index order (the slicer's, for pieces numbered along their
+        paths) as far as the graph allows: the lowest ready node each time."""
+        nonlocal cost, lb
+        cost0, lb0 = cost, lb
+        deg = list(indeg)
+        ready = [j for j in range(n) if deg[j] == 0]
+        heapify(ready)
+        for _ in range(n):
+            j = heappop(ready)
+            e = 2 * j
+            # A gap exactly where the search's candidates would see one.
+            if whole_rows:
+                r = rows.get(cur)
+                if r is None:
+                    r = rows[cur] = np.hypot(ex - ex[cur], ey - ey[cur]).tolist()
+                gap = r[e] > D
+            else:
+                gap = e not in (start_close if cur < 0 else close_e[close_at[cur]:close_at[cur + 1]])
+            apply(base[e] if gap else 0.0, gap, e)
+            for t in succ[j]:
+                deg[t] -= 1
+                if deg[t] == 0:
+                    heappush(ready, t)
+        result = (cost, list(seq))
+        for _ in range(n):
+            undo()
+        cost, lb = cost0, lb0           # bit for bit: n steps there and back may round
+        return result
+
     g_cost, g_order = greedy_finish()
     best_cost, best_order = g_cost, g_order
+    if n > 1:
+        # The slicer's order, kept where the graph allows, is often better than the greedy
+        # start: the search then begins with the better bound.
+        s_cost, s_order = in_turn()
+        if s_cost < best_cost - 1e-9:
+            best_cost, best_order = s_cost, s_order
     t0 = clock()
     expansions = 0
     complete = True

@@ -357,6 +357,16 @@ def _reference_search(first, last, rev, cost, src, dst, start, made0, D, max_exp
 
     g_cost, g_order = greedy([])
     best_cost, best_order = g_cost, g_order
+    if n > 1:
+        # and the nodes forward in index order, the lowest ready one each time
+        turn: list = []
+        while len(turn) < n:
+            done = {j for j, _ in turn}
+            j = min(j for j in range(n) if j not in done and
+                    not any(v == j and u not in done for u, v in zip(src.tolist(), dst.tolist())))
+            turn.append((j, 0))
+        if state(turn)[2] < best_cost - 1e-9:
+            best_cost, best_order = state(turn)[2], [(x, False) for x, _ in turn]
     seq, stack, expansions = [], [[cands([], branch), 0]], 0
     while stack:
         if best_cost <= 1e-12:

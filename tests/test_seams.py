@@ -1,5 +1,6 @@
 """core.seams.search against the implementation it replaced (copied below, verbatim but for
-its names: our own code, commit 6137357): the same input gives the same SearchResult in every
+its names and the start from the slicer's order added since: our own code, commit 6137357):
+the same input gives the same SearchResult in every
 field (order, cost and greedy cost bit for bit, greedy order, expansions, complete), on drawn
 layers small (whole distance rows, brute-force pairs) and large (the grid, the lists of
 entries within D), with distances that tie and land exactly on D."""
@@ -212,6 +213,24 @@ def _search_before(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap
 
     g_cost, g_order = greedy_finish()
     best_cost, best_order = g_cost, g_order
+    if n > 1:
+        # (Added with the search's start from the slicer's order: the nodes forward in index
+        # order, the lowest ready one each time, when that beats the greedy start.)
+        cost0, lb0 = st["cost"], st["lb"]
+        deg = list(indeg)
+        for _ in range(n):
+            j = min(x for x in range(n) if deg[x] == 0 and not placed[x])
+            cur = st["cur"]
+            d, close = (d_start, close_start) if cur < 0 else row(cur)
+            apply(0.0 if close[2 * j] else float(base_g[2 * j]), float(d[2 * j]), j, 0)
+            for t in succ[j]:
+                deg[t] -= 1
+        s_cost, s_order = st["cost"], list(st["seq"])
+        for _ in range(n):
+            undo()
+        st["cost"], st["lb"] = cost0, lb0
+        if s_cost < best_cost - 1e-9:
+            best_cost, best_order = s_cost, s_order
     t0 = clock()
     expansions = 0
     complete = True
