@@ -10,10 +10,11 @@
    otherwise 1 + theta/(2 pi), theta the angle opening to the outside of the layer's contour
    there, and nothing for a gap where a gap already is. Branch and bound (prune on cost + lower
    bound >= best, and finish greedily once no remaining exit/entry pair matches), anytime from
-   a greedy start, bounded by order.max_expansions. Infill may be reversed; perimeters only
-   with order.reverse_perimeters.
-4. A last resort (core/lift.py) replays the ordered layer with the checker and raises what
-   would still plough.
+   the better of a greedy start and the slicer's order (as far as the graph allows), bounded
+   by order.max_expansions. Infill may be reversed; perimeters only with
+   order.reverse_perimeters.
+4. A last resort (core/lift.py) replays the pieces of the ordered layer with the checker and
+   raises what would still plough.
 
 Untouched paths print first, in their source order, as source lines; the touched subpaths follow
 as rewritten paths reached by the writer's own travels. Work is done per block: between object

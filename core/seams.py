@@ -3,7 +3,8 @@
 A gap (the next subpath starting farther than seam_distance * w from where the last ended)
 costs 1 + theta / (2 pi), theta the angle opening to the outside of the layer's contour there
 (Contour), and nothing where a gap already is. search() finds a topological order of the
-height-constraint graph that keeps that cost low: branch and bound from a greedy start, pruned
+height-constraint graph that keeps that cost low: branch and bound from the better of a greedy
+start and the slicer's order (the pieces in index order, as far as the graph allows), pruned
 on cost + lower bound and finished greedily once no exit/entry pair is left to match, bounded
 by a count of expansions so the same input gives the same order offline and live.
 """
