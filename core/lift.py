@@ -170,10 +170,17 @@ def _settle(program: Program, items: list, paths: PathSet, params: Params, tol: 
         return 0
     # Only the pieces' tips are replayed: a source line's tip never moves, so its pairs lift
     # nothing (what it ploughs is the checker's to count), and they were a third of the
-    # samples. (Tips printed before the first piece never plough anyway.)
-    query = mine
-    zq = np.minimum(p0[ext & query, 2], p1[ext & query, 2])
-    rise = max(0.0, min(max(top, float(np.maximum(p0[ext, 2], p1[ext, 2]).max())) - float(zq.min()), 2.0))
+    # samples. (Tips printed before the first piece never plough anyway.) Nor a piece's move
+    # that runs at the highest any bead can reach, less the tolerance (a top skin held at the
+    # slab's top): tips only rise, beads never pass that, so it can never plough. (The rows
+    # are the writer's 1 um; the lift works on the heights themselves: 1 um of slack.)
+    z_low = np.minimum(p0[:, 2], p1[:, 2])
+    highest = max(top, float(np.maximum(p0[ext, 2], p1[ext, 2]).max()))
+    query = mine & (z_low < highest - (tol - _MARGIN) + 1e-3)
+    if not (ext & query).any():
+        return 0
+    zq = z_low[ext & query]
+    rise = max(0.0, min(highest - float(zq.min()), 2.0))
     lin: list = []
     # Source lines never move: a pair of a source bead (among source beads) no higher than
     # tol - margin above the tip's move can never plough, and is not paired.

@@ -486,6 +486,28 @@ def test_the_lift_raises_a_piece_that_would_plough_and_nothing_else():
     assert second.min() >= z_first.max() - 0.02 - 1e-9 and second.max() <= z_first.max()
 
 
+@pytest.mark.parametrize("below_top, lifts", [(0.025, True), (0.01, False)])
+def test_the_lift_replays_a_piece_just_under_the_slabs_top(below_top, lifts):
+    # A line at the slab's top, then one beside it a little lower. A move that runs within the
+    # tolerance of the highest bead can never plough and is not replayed; one just beyond it
+    # is, and is lifted (the boundary is the tolerance less the lift's margin, plus the
+    # writer's 1 um rounding).
+    text = gcode_layer([np.array([[0.0, 0.0], [10.0, 0.0]]), np.array([[10.0, 0.8], [0.0, 0.8]])])
+    params = Params()
+    top = 0.28                      # the slab's top over the layer's Z (h 0.6)
+    field = lambda x, y: np.where(y < 0.4, 0.5, top - below_top)
+    program, (a, b), ps, plan, _, _ = run_layer(text, field, reorder=False)
+    assert ps.xyz[ps.path(0), 2].min() == pytest.approx(ps.z + top)
+    assert ps.xyz[ps.path(1), 2].max() == pytest.approx(ps.z + top - below_top)
+    paths = antialias.PathSet(ps.z, ps.h, ps.line_start, ps.line_stop, ps.off, ps.xyz.copy(), ps.delta.copy(),
+                              ps.e, ps.f, ps.touched, ps.role, {})
+    got = lift.lift_ploughs(program, list(plan.items), paths, params, 0.02)
+    assert (got["lifted"] > 0) == lifts
+    res = interference.check_moves(*lift.layer_moves(program, list(plan.items), paths)[:4], params.w, params.tau,
+                                   params.alpha_deg, 0.02)
+    assert res["ploughs"] == 0
+
+
 def test_the_lift_leaves_what_a_source_line_ploughs_to_the_checker():
     # A raised line printed first, then a flat source line beside it: the source line's tip
     # ploughs the raised bead. Only a rewritten path can be lifted, so nothing moves, and the
