@@ -143,29 +143,46 @@ def lifts(program: Program, plan: Plan, pset: PathSet, beads: Beads, dead: set, 
         e_xy = np.concatenate([e_xy, np.array(ends, float).reshape(-1, 2)])
         tr_pos = np.concatenate([tr_pos, np.array(before, np.int64)])
     need = beads.need(s_xy, e_xy, tr_pos)
-    source = {int(i): float(v) for i, v in zip(tr, need[:n]) if np.isfinite(v)}
-    planned = {key: (st_, float(v)) for key, st_, v in zip(keys, starts, need[n:])}
+    fin = np.isfinite(need[:n])
+    source = dict(zip(tr[fin].tolist(), need[:n][fin].tolist()))
+    planned = {key: (st_, v) for key, st_, v in zip(keys, starts, need[n:].tolist())}
     return source, planned
 
 
 def _writer_travels(program: Program, plan: Plan, pset: PathSet, dead: set, a: int) -> tuple[list, list, list, list]:
     """The writer's own travels (see lifts): key, start XY, end XY and plan position of each."""
-    kind, moved_xy, lines = program.kind, program.moved_xy, program.lines
+    kind, lines = program.kind, program.lines
     # The writer starts where the source is before the layer.
     here = tuple(program.xyz[a - 1, :2].tolist()) if a > 0 else (program.start.x, program.start.y)
     keys, starts, ends, before = [], [], [], []
-    for k, it in enumerate(plan.items):
+    items = plan.items
+    # The spans' XY moves (E and F moves leave XY where it is), found once for the layer, and
+    # each path's two ends: per item, a slice of lists.
+    spans = [(it[1], it[2]) for it in items if it[0] == "src"]
+    mv: list = []
+    cut: list = []
+    if spans:
+        lo, hi = min(s for s, _ in spans), max(t for _, t in spans)
+        kd = kind[lo:hi]
+        mv_a = (((kd == MOVE) | (kd == ARC)) & program.moved_xy[lo:hi]).nonzero()[0] + lo
+        mv = mv_a.tolist()
+        cut = mv_a.searchsorted(np.asarray(spans, np.int64).reshape(-1)).tolist()
+    off = pset.off
+    heads = pset.xyz[np.minimum(off[:-1], max(len(pset.xyz) - 1, 0)), :2].tolist() if len(pset.xyz) else []
+    tails = pset.xyz[np.maximum(off[1:] - 1, 0), :2].tolist() if len(pset.xyz) else []
+    nonempty = (off[1:] > off[:-1]).tolist()
+    n_span = 0
+    for k, it in enumerate(items):
         if it[0] == "src":
-            kd = kind[it[1]:it[2]]
-            mv = ((kd == MOVE) | (kd == ARC)).nonzero()[0] + it[1]
-            mv = mv[moved_xy[mv]]           # (E and F moves leave XY where it is)
-            prev = plan.items[k - 1] if k else None
+            span = mv[cut[2 * n_span]:cut[2 * n_span + 1]]
+            n_span += 1
+            prev = items[k - 1] if k else None
             # After a reordered path, or lines left out, the printer may be off the source's track.
             off_track = it[1] != a if prev is None else \
                 ((prev[0] == "path" and prev[2]) or (prev[0] == "src" and prev[2] != it[1]))
             if off_track:
                 # (A dead travel leaves the printer where it is.)
-                first = _first_live(mv, dead)
+                first = _first_live(span, dead)
                 if first is not None:
                     if kind[first] == MOVE and program.de[first] <= 1e-9 and names_xy(lines[first]):
                         keys.append(("src", first))
@@ -175,25 +192,25 @@ def _writer_travels(program: Program, plan: Plan, pset: PathSet, dead: set, a: i
                         ends.append(keys[-1][1])
                     starts.append(here)
                     before.append(k)
-            last = _first_live(mv[::-1], dead)
+            last = _first_live(span[::-1], dead)
             if last is not None:
                 here = tuple(program.xyz[last, :2].tolist())
         else:
-            sl = pset.path(it[1])
-            if sl.stop > sl.start:
+            p = it[1]
+            if nonempty[p]:
                 if it[2]:
-                    to = tuple(pset.xyz[sl.start, :2].tolist())
+                    to = tuple(heads[p])
                     keys.append((k, to))
                     starts.append(here)
                     ends.append(to)
                     before.append(k)
-                here = tuple(pset.xyz[sl.stop - 1, :2].tolist())
+                here = tuple(tails[p])
     return keys, starts, ends, before
 
 
-def _first_live(lines: np.ndarray, dead: set) -> int | None:
+def _first_live(lines: list, dead: set) -> int | None:
     """The first of these line numbers that is not a dead travel."""
     for i in lines:
-        if int(i) not in dead:
-            return int(i)
+        if i not in dead:
+            return i
     return None
