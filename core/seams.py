@@ -533,37 +533,39 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
 
     def in_turn() -> tuple[float, list]:
         """The nodes forward in index order (the slicer's, for pieces numbered along their
-        paths) as far as the graph allows: the lowest ready node each time."""
-        nonlocal cost, lb
-        cost0, lb0 = cost, lb
+        paths) as far as the graph allows, the lowest ready node each time, priced as apply
+        would price them (without apply's bookkeeping: nothing here is searched from)."""
         deg = list(indeg)
         ready = [j for j in range(n) if deg[j] == 0]
         heapify(ready)
+        freed: set = set()              # entries a gap made on the way has made free
+        at, total, order = -1, cost, []     # (from the root's cost: the sums apply makes)
         for _ in range(n):
             j = heappop(ready)
             e = 2 * j
             # A gap exactly where the search's candidates would see one.
             if whole_rows:
-                r = rows.get(cur)
+                r = rows.get(at)
                 if r is None:
-                    r = rows[cur] = np.hypot(ex - ex[cur], ey - ey[cur]).tolist()
+                    r = rows[at] = np.hypot(ex - ex[at], ey - ey[at]).tolist()
                 gap = r[e] > D
             else:
-                gap = e not in (start_close if cur < 0 else close_e[close_at[cur]:close_at[cur + 1]])
-            apply(base[e] if gap else 0.0, gap, e)
+                gap = e not in (start_close if at < 0 else close_e[close_at[at]:close_at[at + 1]])
+            if gap:
+                total += 0.0 if e in freed else base[e]
+                freed.update(nbrs[e])
+                freed.update(nbrs[at] if at >= 0 else start_nb)
+            at = e ^ 1
+            order.append(step[e])
             for t in succ[j]:
                 deg[t] -= 1
                 if deg[t] == 0:
                     heappush(ready, t)
-        result = (cost, list(seq))
-        for _ in range(n):
-            undo()
-        cost, lb = cost0, lb0           # bit for bit: n steps there and back may round
-        return result
+        return total, order
 
     g_cost, g_order = greedy_finish()
     best_cost, best_order = g_cost, g_order
-    if n > 1:
+    if n > 1 and best_cost > lb + 1e-9:
         # The slicer's order, kept where the graph allows, is often better than the greedy
         # start: the search then begins with the better bound.
         s_cost, s_order = in_turn()
