@@ -98,7 +98,9 @@ class Contour:
 
     def theta(self, points: np.ndarray) -> np.ndarray:
         """The exterior angle at the sharpest contour point within 2w of each point, or 2 pi
-        for points away from the contour."""
+        for points away from the contour. Of points as sharp, the smaller angle: the answer
+        does not depend on the order the grid finds them in (a straight edge's points turn by
+        +-4e-16 as they are rounded)."""
         points = np.asarray(points, float).reshape(-1, 2)
         out = np.full(len(points), 2 * math.pi)
         if self.grid is None or len(points) == 0:
@@ -107,7 +109,7 @@ class Contour:
         if len(qi):
             ang = self.ang
             dev = np.abs(ang[pi] - math.pi)
-            o = np.lexsort((-dev, qi))
+            o = np.lexsort((ang[pi], -dev, qi))
             qi, pi = qi[o], pi[o]
             first = np.concatenate([[True], qi[1:] != qi[:-1]])
             out[qi[first]] = ang[pi[first]]
