@@ -143,18 +143,6 @@ class _Writer:
             row = self._rows[i] = (x, y, z, float(p.e_file[i]), float(p.f[i]), bool(p.rel_e[i]))
         return row
 
-    def src_z(self, i: int) -> float:
-        return self._src(i)[2]
-
-    def src_e(self, i: int) -> float:
-        return self._src(i)[3]
-
-    def src_f(self, i: int) -> float:
-        return self._src(i)[4]
-
-    def src_xy(self, i: int) -> tuple[float, float]:
-        return self._src(i)[:2]
-
     def rel_at(self, i: int) -> bool:
         return self._src(i)[5]
 
@@ -192,8 +180,6 @@ class _Writer:
         hit = self.planned.get(key)
         if hit is not None and abs(hit[0][0] - xy[0]) < 1e-9 and abs(hit[0][1] - xy[1]) < 1e-9:
             return hit[1]
-        if self.beads.grid is None:
-            return -np.inf                  # no raised bead on the layer
         return float(self.beads.need(np.array([xy]), np.array([to]), pos)[0])
 
     def go_to(self, xyz_to: tuple, pos: int) -> None:

@@ -553,10 +553,12 @@ class MoveText:
         ks = np.arange(len(off) - 1) if use is None else np.asarray(use, np.int64)
         cnt = off[ks + 1] - off[ks]
         # The used polylines' vertices, one run each; at[k]: where polyline k's run begins.
-        self.at = np.full(len(off) - 1, -1, np.int64)
-        self.at[ks] = cnt.cumsum() - cnt
+        # (at, off and fq as Python lists: lines() reads a few entries per polyline, and a
+        # numpy scalar per lookup costs more than a short path.)
+        at = np.full(len(off) - 1, -1, np.int64)
+        at[ks] = cnt.cumsum() - cnt
+        self.at, self.off = at.tolist(), off.tolist()
         rows = ranges(off[ks], cnt)
-        self.off = off
         self.e = np.asarray(e, float)[rows]
         q = np.round(np.asarray(xyz, float)[rows], 3)
         # Against the vertex before (within a run: a polyline's first vertex starts no move).
@@ -575,22 +577,19 @@ class MoveText:
                 h += " Z" + z
             heads.append(h + " E")
         self.heads = heads
-        self.fq = np.round(np.asarray(f, float)[rows], 1)
+        fq = np.round(np.asarray(f, float)[rows], 1)
         f_changed = np.ones(len(q), bool)
-        f_changed[1:] = self.fq[1:] != self.fq[:-1]
-        self.sf = fmt_array(self.fq, 1)
+        f_changed[1:] = fq[1:] != fq[:-1]
+        self.fq = fq.tolist()
+        self.sf = fmt_array(fq, 1)
         self.f_words = [" F" + w if c else "" for w, c in zip(self.sf, f_changed.tolist())]
         self._se: list[str] | None = None
-        self._at = self._off = self._fq = None
 
     def lines(self, k: int, prev_f: float, e_words: np.ndarray | None = None) -> list[str]:
         """The moves of polyline k, from its first vertex on (with the printer's feed prev_f
         before them). E words: the polyline's own (relative E), or e_words, one per move."""
-        if self._at is None:
-            # (Python ints and floats: a numpy scalar per lookup costs more than a short path.)
-            self._at, self._off, self._fq = self.at.tolist(), self.off.tolist(), self.fq.tolist()
-        i0 = self._at[k] + 1
-        i1 = i0 + self._off[k + 1] - self._off[k] - 1
+        i0 = self.at[k] + 1
+        i1 = i0 + self.off[k + 1] - self.off[k] - 1
         if i1 <= i0:
             return []
         if e_words is None:
@@ -601,7 +600,7 @@ class MoveText:
             se = fmt_array(e_words, 5)
         out = [h + e + fw for h, e, fw in zip(self.heads[i0:i1], se, self.f_words[i0:i1])]
         # The first move's F word is decided by the printer's feed, not the vertex before.
-        fw = " F" + self.sf[i0] if self._fq[i0] != round(prev_f, 1) else ""
+        fw = " F" + self.sf[i0] if self.fq[i0] != round(prev_f, 1) else ""
         out[0] = self.heads[i0] + se[0] + fw
         return out
 

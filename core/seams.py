@@ -400,6 +400,17 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
     rows: dict = {-1: d_start_l}
     step = [(e >> 1, bool(e & 1)) for e in range(2 * n)]       # what the order says of entry e
 
+    def row(at: int) -> list:
+        """A small layer's distances from exit `at` (-1: the start) to every entry, kept."""
+        r = rows.get(at)
+        if r is None:
+            r = rows[at] = np.hypot(ex - ex[at], ey - ey[at]).tolist()
+        return r
+
+    def close(at: int) -> list:
+        """A large layer's entries within D of exit `at` (-1: the start), nearest first."""
+        return start_close if at < 0 else close_e[close_at[at]:close_at[at + 1]]
+
     def candidates(limit: int) -> list:
         """The first `limit` available entries by (cost, distance, node, orientation), as
         (cost, gap, entry): those within D of where the last path ended (no gap, no cost)
@@ -407,9 +418,7 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
         if not av:
             return []
         if whole_rows:
-            r = rows.get(cur)
-            if r is None:
-                r = rows[cur] = np.hypot(ex - ex[cur], ey - ey[cur]).tolist()
+            r = row(cur)
             if len(av) == 1:
                 e = av[0]
                 return [(base[e], True, e) if r[e] > D else (0.0, False, e)]
@@ -420,7 +429,7 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
             keys.sort()
             return [(c, d > D, e) for c, d, e in keys[:limit]]
         out = []
-        for e in (start_close if cur < 0 else close_e[close_at[cur]:close_at[cur + 1]]):
+        for e in close(cur):
             if is_av[e]:
                 out.append((0.0, False, e))
                 if len(out) == limit:
@@ -546,13 +555,7 @@ def search(first: np.ndarray, last: np.ndarray, can_rev: np.ndarray, gap_cost: n
             j = heappop(ready)
             e = 2 * j
             # A gap exactly where the search's candidates would see one.
-            if whole_rows:
-                r = rows.get(at)
-                if r is None:
-                    r = rows[at] = np.hypot(ex - ex[at], ey - ey[at]).tolist()
-                gap = r[e] > D
-            else:
-                gap = e not in (start_close if at < 0 else close_e[close_at[at]:close_at[at + 1]])
+            gap = row(at)[e] > D if whole_rows else e not in close(at)
             if gap:
                 total += 0.0 if e in freed else base[e]
                 freed.update(nbrs[e])
